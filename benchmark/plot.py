@@ -23,7 +23,8 @@ Table 1. `summary.md`: one row per (env, configuration) with n, the diverged run
 return, and where logged the final (last logged) q_star_error, policy_gain_error (LQR) and
 coverage (Maze), each as mean +- std over the runs. Diverged runs stay in: their curve stops with an
 x, their converged value is that of their last evaluations, and the cell and legend say how many
-diverged.
+diverged. Unfinished runs (still running, or interrupted) are partial curves: they are left out of
+every figure and table, and both tables name them, unless --include-unfinished.
 """
 
 import argparse
@@ -43,6 +44,8 @@ import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 EVAL = "eval/episodic_return"
+FINISHED = ("completed", "diverged")
+"""the statuses of a run that is done; `running` and `interrupted` runs are partial"""
 
 
 @dataclass
@@ -381,6 +384,15 @@ def summary(runs: list[RunData], last: int) -> str:
     return "\n".join(lines)
 
 
+def unfinished_note(unfinished: list[RunData], included: bool) -> str:
+    """The line both tables end with when some runs have no final status yet."""
+    if not unfinished:
+        return ""
+    names = ", ".join(f"{r.study}/{r.config}/seed {r.seed} ({r.status})" for r in unfinished)
+    verb = "included (partial curves)" if included else "left out"
+    return f"\n{len(unfinished)} unfinished run(s) {verb}: {names}\n"
+
+
 def save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -392,18 +404,27 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("root", type=Path, help="a folder of runs (searched recursively)")
     parser.add_argument("--out", type=Path, help="where the figures and table.md go (default <root>/plots)")
     parser.add_argument("--last", type=int, default=5, help="evaluations at the end of a run that make its converged return")
+    parser.add_argument("--include-unfinished", action="store_true", help="also plot and count runs that are running or interrupted")
     parser.add_argument("--lqr-steps", type=int, nargs="+", help="LQR landscape snapshots (steps); default the first and the last")
     args = parser.parse_args(argv)
     runs = load_runs(args.root)
     if not runs:
         parser.error(f"no run (config.json) under {args.root}")
+    unfinished = [r for r in runs if r.status not in FINISHED]
+    if not args.include_unfinished:
+        runs = [r for r in runs if r.status in FINISHED]
+        if not runs:
+            parser.error(f"every run under {args.root} is unfinished (running or interrupted); add --include-unfinished to plot them")
+    note = unfinished_note(unfinished, included=args.include_unfinished)
+    if note:
+        print(note)
     out = args.out or args.root / "plots"
     out.mkdir(parents=True, exist_ok=True)
     written = (
         reward_figures(runs, out) + sweep_figures(runs, out, args.last) + lqr_figures(runs, out, args.lqr_steps) + maze_figures(runs, out)
     )
-    (out / "table.md").write_text(table(runs, args.last))
-    (out / "summary.md").write_text(summary(runs, args.last))
+    (out / "table.md").write_text(table(runs, args.last) + note)
+    (out / "summary.md").write_text(summary(runs, args.last) + note)
     written += [out / "table.md", out / "summary.md"]
     for path in written:
         print(path)

@@ -566,3 +566,28 @@ def test_plot_sweep_a_diff_and_summary_from_fake_runs(tmp_path, monkeypatch):
     assert rows["TTT"][:2] == ["2", "1"] and rows["TTT"][2] == "-1.50 ± 0.50"
     assert rows["TTT"][3:] == ["1.05 ± 0.35", "0.07 ± 0"] and rows["ETT"][3:] == ["0.15 ± 0.05", "0.01 ± 0"]  # final values, not first
     assert plot.series_label("MA-BN-lr1e-4", "1e-4") == "MA-BN" and plot.series_label("Critic-I-T-buffer100000", "100000") == "Critic-I-T"
+
+
+def test_plot_leaves_unfinished_runs_out_and_names_them(tmp_path):
+    # bugs caught: a run still in progress (no summary.json) or interrupted counted in n and in the
+    # mean, as the first session's summary.md did ("n=4" with one run mid-way); the note missing
+    plot = load_script("benchmark/plot.py")
+    root = tmp_path / "results"
+    evals = lambda v: [(10, v), (20, v)]  # noqa: E731
+    fake_run(root, "lqr", "ddpg_mabn.py", "LQR-v0", "TTT", 1, {plot.EVAL: evals(-1.0)})
+    fake_run(root, "lqr", "ddpg_mabn.py", "LQR-v0", "TTT", 2, {plot.EVAL: evals(-3.0)}, status="diverged")
+    fake_run(root, "lqr", "ddpg_mabn.py", "LQR-v0", "TTT", 3, {plot.EVAL: evals(-100.0)}, status="interrupted")
+    fake_run(root, "lqr", "ddpg_mabn.py", "LQR-v0", "TTT", 4, {plot.EVAL: evals(-200.0)})
+    (root / "lqr" / "ddpg__LQR-v0__TTT__4" / "runs" / "LQR-v0__TTT__4__1" / "summary.json").unlink()  # still running
+
+    def row(summary_md: str) -> list[str]:
+        line = next(li for li in summary_md.splitlines() if li.startswith("| LQR-v0 | TTT |"))
+        return [c.strip() for c in line.strip("|").split("|")][2:5]
+
+    plot.main([str(root)])
+    summary = (root / "plots" / "summary.md").read_text()
+    assert row(summary) == ["2", "1", "-2.00 ± 1.00"]
+    assert "2 unfinished run(s) left out: lqr/TTT/seed 3 (interrupted), lqr/TTT/seed 4 (running)" in summary
+    assert "2 unfinished run(s) left out" in (root / "plots" / "table.md").read_text()
+    plot.main([str(root), "--include-unfinished"])
+    assert row((root / "plots" / "summary.md").read_text())[:2] == ["4", "1"]
