@@ -422,6 +422,12 @@ def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor 
     """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a group norm
     with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached, [members * features]."""
     c, n = x.shape[0] * x.shape[1], x.shape[2]
+    if torch.compiler.is_compiling():  # the same math as plain ops, which inductor fuses; its group norm runs slower
+        var, mean = torch.var_mean(x.reshape(c, n), dim=1, unbiased=False, keepdim=True)
+        inv_std = (var + eps).rsqrt()
+        y = (x.reshape(c, n) - mean) * inv_std
+        y = y if weight is None else torch.addcmul(bias[:, None], y, weight[:, None])
+        return y.view_as(x), mean.detach().view(c), inv_std.detach().view(c)
     y, mean, inv_std = torch.native_group_norm(x.reshape(1, c, n).contiguous(), weight, bias, 1, c, n, c, eps)
     return y.view_as(x), mean.detach().view(c), inv_std.detach().view(c)
 
@@ -559,7 +565,9 @@ def set_mode(net: nn.Module, letter: str) -> None:
     """The paper's mode letter for one step: T = batch statistics (and update the running ones),
     E = running statistics, nothing updated."""
     training = letter == "T"
-    if net.training != training:  # train() walks every submodule: skip it when nothing changes
+    # train() walks every submodule: skip it when nothing changes. Under torch.compile always call it: the
+    # flags are then set in the graph, not read, so the graph does not depend on the previous step's modes
+    if torch.compiler.is_compiling() or net.training != training:
         net.train(training)
 
 

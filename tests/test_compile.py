@@ -28,6 +28,28 @@ CASES = [(name, *modes) for name in ("ddpg", "sac", "crossq") for modes in MODES
 STEPS = 12
 
 
+@pytest.fixture
+def float64():
+    """Compiled steps compute batch norm's statistics with other ops than eager (plain ops that inductor fuses, where
+    eager calls the group-norm kernel), so they round differently. In float32 Adam turns that into weight differences
+    of about lr (see assert_same_run), 1e-4 in the losses after a dozen updates; in float64 the rounding (1e-17) is far
+    below Adam's eps, and compiled and eager agree at the default tolerance."""
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(torch.float32)
+
+
+def assert_same_run(expected: list[dict], got: list[dict], nets_expected, nets_got) -> None:
+    """Compiled and eager agree on every update's metrics and on the final weights. The pixel scripts turn frames into
+    float32 themselves, so their tests stay in float32 and train with SGD: Adam's first steps move a weight by about
+    lr whatever its gradient's size, and a bias before a T-mode BN has a zero gradient up to rounding, so under Adam
+    the rounding of compiled and eager (1e-9) became weight differences of 1e-3."""
+    for e, c in zip(expected, got, strict=True):
+        torch.testing.assert_close(c, e)
+    for e, c in zip(nets_expected, nets_got, strict=True):
+        torch.testing.assert_close(c.state_dict(), e.state_dict())
+
+
 @functools.cache
 def script(name: str):
     m = load_script(f"{name}_mabn.py")
@@ -114,6 +136,7 @@ def train(name: str, a, passes: tuple, steps: range, g: torch.Generator, after_w
 
 
 @pytest.mark.parametrize("name, actor_modes, critic_modes", CASES)
+@pytest.mark.usefixtures("float64")
 def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(name, actor_modes, critic_modes):
     # bugs caught: a set_mode that dynamo cannot trace (a graph break per pass), a step whose compiled graph depends on
     # what the previous step or an evaluation left behind (a recompile whenever they differ), an optimizer step inside
@@ -226,7 +249,7 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
     for kind in ("eager", "compiled"):
         torch.manual_seed(0)
         nets = m.make_nets(obs_shape, act_dim, args, torch.device("cpu"))
-        optimizers = {k: torch.optim.Adam(getattr(nets, k).parameters(), lr=1e-3) for k in ("encoder", "actor", "critic")}
+        optimizers = {k: torch.optim.SGD(getattr(nets, k).parameters(), lr=1e-2) for k in ("encoder", "actor", "critic")}
         passes = (m.encode, m.critic_passes, m.actor_passes)
         if kind == "compiled":
             passes = tuple(m.compile_passes(p, backend="aot_eager") for p in passes)
@@ -247,10 +270,7 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
         runs[kind] = (out, nets)
     assert not counters["graph_break"], dict(counters["graph_break"])
     assert counters["stats"]["unique_graphs"] == warm["unique_graphs"], "a recompile after the first updates"
-    for e, c in zip(runs["eager"][0], runs["compiled"][0], strict=True):
-        torch.testing.assert_close(c, e)
-    for e, c in zip(runs["eager"][1], runs["compiled"][1], strict=True):
-        torch.testing.assert_close(c.state_dict(), e.state_dict())
+    assert_same_run(runs["eager"][0], runs["compiled"][0], runs["eager"][1], runs["compiled"][1])
 
 
 def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
@@ -269,8 +289,8 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
         qf = m.TwinCritic(encoder.out_dim, n_actions, args.critic_hidden, m.norm_config(args, args.critic_norm))
         encoder_target, qf_target = copy.deepcopy(encoder).requires_grad_(False), copy.deepcopy(qf).requires_grad_(False)
         q_opt, actor_opt = (
-            torch.optim.Adam([*encoder.parameters(), *qf.parameters()], lr=1e-3),
-            torch.optim.Adam(actor.parameters(), lr=1e-3),
+            torch.optim.SGD([*encoder.parameters(), *qf.parameters()], lr=1e-2),
+            torch.optim.SGD(actor.parameters(), lr=1e-2),
         )
         log_alpha = torch.tensor(-1.0, requires_grad=True)
         alpha, alpha_opt = log_alpha.detach().exp(), torch.optim.Adam([log_alpha], lr=1e-3)
@@ -298,10 +318,7 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
         runs[kind] = (out, (encoder, actor, qf))
     assert not counters["graph_break"], dict(counters["graph_break"])
     assert counters["stats"]["unique_graphs"] == warm["unique_graphs"], "a recompile after the first updates"
-    for e, c in zip(runs["eager"][0], runs["compiled"][0], strict=True):
-        torch.testing.assert_close(c, e)
-    for e, c in zip(runs["eager"][1], runs["compiled"][1], strict=True):
-        torch.testing.assert_close(c.state_dict(), e.state_dict())
+    assert_same_run(runs["eager"][0], runs["compiled"][0], runs["eager"][1], runs["compiled"][1])
 
 
 def test_gpu_speed_says_it_has_no_gpu_and_runs_a_tiny_cpu_version(capsys):
