@@ -83,6 +83,11 @@ class Args:
     """optimizer of actor and critic (the paper's SGD study is plain SGD)"""
     exploration_noise: float = 0.1
     """std of the Gaussian exploration noise, in units of the action scale"""
+    target_policy_noise: float = 0.0
+    """std of TD3's target policy smoothing noise on Actor-II's action, in units of the action scale; 0 is DDPG. Not
+    in the paper: our check of Critic-III in T on a deterministic action (docs/small-scale/README.md)"""
+    target_noise_clip: float = 0.5
+    """TD3's clip of the target policy smoothing noise, in units of the action scale"""
     policy_frequency: int = 2
     """steps between actor updates (the targets are updated with the actor, as in CleanRL)"""
     actor_hidden: tuple[int, ...] = (256, 256)
@@ -190,6 +195,8 @@ def check_args(args: Args) -> None:
         ("--tau", args.tau, "(0, 1]"),
         ("--learning-rate", args.learning_rate, "(0, inf)"),
         ("--exploration-noise", args.exploration_noise, "[0, inf)"),
+        ("--target-policy-noise", args.target_policy_noise, "[0, inf)"),
+        ("--target-noise-clip", args.target_noise_clip, "[0, inf)"),
         ("--bn-momentum", args.bn_momentum, "(0, 1]"),
         ("--bn-eps", args.bn_eps, "(0, inf)"),
         ("--brn-warmup-steps", args.brn_warmup_steps, "[0, inf)"),
@@ -1010,12 +1017,23 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
     return torch.optim.Adam(params, lr=lr, fused=True, capturable=args.cudagraphs and torch.cuda.is_available())
 
 
+def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
+    """TD3's target policy smoothing (Fujimoto et al., 2018, eq. 14): clipped Gaussian noise on the target action, kept
+    in the action bounds. DDPG has none: its Critic-III batch (s', mu'(s')) then lies on the graph of mu', and BN in T
+    normalizes it with that degenerate batch's statistics (docs/small-scale/README.md, LQR)."""
+    noise = (torch.randn_like(actions) * args.target_policy_noise).clamp(-args.target_noise_clip, args.target_noise_clip)
+    low, high = actor.action_bias - actor.action_scale, actor.action_bias + actor.action_scale
+    return torch.maximum(torch.minimum(actions + noise * actor.action_scale, high), low)
+
+
 def critic_passes(data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, args: Args) -> dict[str, torch.Tensor]:
     """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
     with torch.no_grad():
         # Actor-II: the target actor's next action
         set_mode(actor_target, args.actor_modes[1])
         next_actions = actor_target(data.next_obs)
+        if args.target_policy_noise > 0:
+            next_actions = smoothed(next_actions, actor_target, args)
         # Critic-III: y = r + gamma * (1 - done) * Q_target(s', mu'(s'))
         set_mode(qf_target, args.critic_modes[2])
         target = data.rewards + args.gamma * (1 - data.terminations) * qf_target(data.next_obs, next_actions)

@@ -280,6 +280,27 @@ STUDIES: dict[str, Study] = {
         ),
         check=True,
     ),
+    # DDPG's Critic-III action is deterministic, SAC's, CrossQ's and DrQ-v2's are not: TD3's target smoothing on it
+    "lqr-smoothing": Study(
+        "LQR, 20k steps: lqr-modes' critic-only ETT and TTT, MA-BN and Origin with TD3's target smoothing on Critic-III",
+        (
+            Grid(
+                "ddpg_mabn.py",
+                ("LQR-v0",),
+                per_mode(
+                    {
+                        "critic-ETT+smooth": {"actor-norm": "none", "critic-norm": "bn", "critic-modes": "ETT"},
+                        "critic-TTT+smooth": {"actor-norm": "none", "critic-norm": "bn", "critic-modes": "TTT"},
+                        "MA-BN+smooth": MA_BN,
+                        "Origin+smooth": ORIGIN,
+                    },
+                    gamma=LQR_GAMMA,
+                    **{"target-policy-noise": "0.2", "target-noise-clip": "0.5"},
+                ),
+            ),
+        ),
+        check=True,
+    ),
     "maze-modes": Study(
         "Maze, 30k steps: Origin vs MA-BN (critic ETT), and MA-BN's critic in ETE and EEE; reward and coverage",
         (

@@ -81,7 +81,7 @@ def batch(seed=0, n=B):
         torch.rand(n, 1, generator=g) * 4 - 2,
         torch.randn(n, generator=g),
         torch.randn(n, 3, generator=g),
-        TERMINATED[:n].clone(),
+        TERMINATED.repeat(-(-n // B))[:n],
     )
 
 
@@ -110,6 +110,25 @@ def test_critic_target_and_loss(actor_modes, critic_modes, perturb):
     torch.testing.assert_close(metrics["losses/qf_values"], q2.detach().mean())
     for p, old, g in zip(qf.parameters(), before, grads, strict=True):  # the loss that was backpropagated
         torch.testing.assert_close(p.detach(), old - 0.1 * g)
+
+
+def test_target_policy_smoothing_noises_critic_iii_action_only():
+    # bugs caught: the smoothing noise not scaled by the action scale, not clipped to --target-noise-clip, the noisy
+    # action not kept in the action bounds, the noise put on Critic-II's buffer action instead of Critic-III's
+    args, actor, qf = nets(target_policy_noise=1.0, target_noise_clip=0.6)
+    actor_target, qf_target = perturbed_copy(actor, 1), perturbed_copy(qf, 2)
+    data = batch(n=64)
+    torch.manual_seed(5)
+    with torch.no_grad():
+        clean = mu(actor_target, data.next_obs, "T")
+        noise = torch.randn(clean.shape).clamp(-0.6, 0.6)
+        noisy = (clean + 2.0 * noise).clamp(-2.0, 2.0)
+        y = data.rewards + 0.8 * (1 - data.terminations) * q(qf_target, data.next_obs, noisy, "T")
+    assert (noise.abs() == 0.6).any() and (noisy.abs() == 2.0).any()  # the batch exercises both clips
+    loss = (q(qf, data.obs, data.actions, "T") - y).square().mean()
+    torch.manual_seed(5)
+    metrics = ddpg.update_critic(data, actor_target, qf, qf_target, ddpg.make_optimizer(qf.parameters(), args, 0.0), args)
+    torch.testing.assert_close(metrics["losses/qf_loss"], loss.detach())
 
 
 @pytest.mark.parametrize("critic_modes, mix_rows", [("TTT", 4), ("ETT", 0), ("TET", 0)])

@@ -209,7 +209,7 @@ PAPER_STUDIES = {
     "maze": 2,
     "lqr": 3,
 }
-CHECKS = {"lqr-modes": 9, "maze-modes": 4, "pendulum-critic-i": 3, "sac-hopper": 3, "crossq-hopper": 3}
+CHECKS = {"lqr-modes": 9, "lqr-smoothing": 4, "maze-modes": 4, "pendulum-critic-i": 3, "sac-hopper": 3, "crossq-hopper": 3}
 
 
 def test_every_study_expands_to_its_grid_and_parses_with_each_script():
@@ -336,6 +336,12 @@ def test_issue_11_checks_have_their_settings():
     }
     assert all(lqr[c]["actor-norm"] == "none" and lqr[c]["critic-norm"] == "bn" for c in critic_only)
     assert {k: lqr["MA-BN"][k] for k in studies.MA_BN} == studies.MA_BN
+
+    smooth, envs, _ = cells("lqr-smoothing")
+    assert envs == {"LQR-v0"} and all(f["total-timesteps"] == "20000" and f["gamma"] == "0.9" for f in smooth.values())
+    assert all((f["target-policy-noise"], f["target-noise-clip"]) == ("0.2", "0.5") for f in smooth.values())
+    for config in ("critic-ETT", "critic-TTT", "MA-BN", "Origin"):  # the same cells as lqr-modes', smoothed
+        assert {k: v for k, v in smooth[config + "+smooth"].items() if not k.startswith("target-")} == lqr[config]
 
     maze, envs, _ = cells("maze-modes")
     assert envs == {"Maze-v0"} and all(int(f["total-timesteps"]) >= 30_000 for f in maze.values())
