@@ -12,6 +12,8 @@ import torch
 from torch import nn
 
 ROOT = Path(__file__).resolve().parents[1]
+if os.environ.get("PYTEST_XDIST_WORKER"):  # `pytest -n 2`: one thread per worker, so that two workers share two cores
+    torch.set_num_threads(1)
 SCRIPTS = ["ddpg_mabn.py", "sac_mabn.py", "crossq_mabn.py", "drqv2_mabn.py", "sdsac_mabn.py"]
 # DESIGN.md section 6: the tags every run writes (plus losses/alpha where there is an alpha)
 SECTION_6_TAGS = frozenset(

@@ -1,5 +1,6 @@
 """The paper's studies: LQR-v0 and Maze-v0 in ddpg_mabn.py, benchmark/studies.py and benchmark/plot.py."""
 
+import copy
 import json
 import re
 from pathlib import Path
@@ -597,3 +598,37 @@ def test_plot_leaves_unfinished_runs_out_and_names_them(tmp_path):
     assert "2 unfinished run(s) left out" in (root / "plots" / "table.md").read_text()
     plot.main([str(root), "--include-unfinished"])
     assert row((root / "plots" / "summary.md").read_text())[:2] == ["4", "1"]
+
+
+def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic():
+    # bugs caught: the check's T pass left moving the target critic's running statistics (every later figure shifts),
+    # Critic-III's T and E swapped, T@(s,a) normalizing with Critic-III's own batch instead of the reference one
+    check = load_script("benchmark/critic_iii_check.py")
+    ddpg = check.load_ddpg()
+    args = ddpg.Args(env_id="LQR-v0", actor_norm="none", critic_norm="bn", critic_hidden=(16,), actor_hidden=(8,), batch_size=32)
+    env = ddpg.make_env("LQR-v0", 0)
+    torch.manual_seed(0)
+    actor, qf = ddpg.Actor(env, args.actor_hidden, ddpg.norm_config(args, "none")), ddpg.Critic(env, args.critic_hidden, ddpg.norm_config(args, "bn"))
+    with torch.no_grad():
+        for name, b in qf.named_buffers():
+            if "running" in name:
+                b.add_(torch.rand_like(b))
+    before = copy.deepcopy(qf.state_dict())
+    s, s2, a = torch.rand(32, 1) * 6 - 2, torch.rand(32, 1) * 2 - 1, torch.rand(32, 1) * 0.2  # batches of other statistics
+    out = check.check_batch(ddpg, args, actor, qf, s, s2, a)
+    for k, v in qf.state_dict().items():
+        torch.testing.assert_close(v, before[k])
+    with torch.no_grad():
+        a2 = actor(s2)
+        q_star = torch.as_tensor(ddpg.lqr_q_star(s2[:, 0].numpy(), a2[:, 0].numpy(), args.gamma))
+        err = {}
+        for letter in ("T", "E"):
+            ddpg.set_mode(qf, letter)
+            err[letter] = float((qf(s2, a2) - q_star).norm() / q_star.norm())
+            qf.load_state_dict(before)
+    assert out["target err T"] == pytest.approx(err["T"], rel=1e-5) and out["target err E"] == pytest.approx(err["E"], rel=1e-5)
+    assert err["T"] != pytest.approx(err["E"], rel=1e-3)
+    same = check.check_batch(ddpg, args, actor, qf, s2, s2, a2)  # Critic-II's batch = Critic-III's: T@(s,a) = T
+    assert same["target err T@(s,a)"] == pytest.approx(same["target err T"], rel=1e-5)
+    assert out["target err T@(s,a)"] != pytest.approx(out["target err T"], rel=1e-3)
+    assert check.condition(torch.cat([s, 2 * s + 1], 1)) < 1e-5 < check.condition(torch.cat([s, a], 1))
