@@ -60,8 +60,8 @@ ROOT = Path(__file__).resolve().parents[1]
 class Args:
     widths: tuple[int, ...] = (2048, 256)
     """critic widths to measure (2048 is CrossQ's default)"""
-    updates: tuple[int, ...] = (150, 500)
-    """updates timed at each width (one number per width)"""
+    updates: tuple[int, ...] = ()
+    """updates timed at each width: one number per width, or one for all (default 150 at widths >= 1024, else 500)"""
     learning_starts: int = 1000
     """random steps before the first update (not timed)"""
     warmup_updates: int = 5
@@ -146,8 +146,12 @@ def run(cq, width: int, updates: int, bench: Args) -> dict:
 
 
 def main(bench: Args) -> list[dict]:
+    if not bench.updates:
+        bench.updates = tuple(150 if w >= 1024 else 500 for w in bench.widths)
+    elif len(bench.updates) == 1:
+        bench.updates *= len(bench.widths)
     if len(bench.updates) != len(bench.widths):
-        sys.exit(f"error: --updates needs one number per width ({len(bench.widths)}), got {len(bench.updates)}.")
+        sys.exit(f"error: --updates needs one number per width ({len(bench.widths)}) or one for all, got {len(bench.updates)}.")
     if min(bench.updates) < 2 * bench.log_every:
         sys.exit(f"error: each --updates must be at least 2 * --log-every ({2 * bench.log_every}): the rate spans two logs.")
     if bench.threads is not None:
