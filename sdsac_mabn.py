@@ -821,6 +821,9 @@ def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
     if deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
+    # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
+    # makes; the fill costs a pass over each allocation (1% of an update on the CPU)
+    torch.utils.deterministic.fill_uninitialized_memory = False
     torch.backends.cudnn.deterministic = deterministic
     torch.backends.cudnn.benchmark = False
     return device

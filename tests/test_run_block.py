@@ -13,9 +13,10 @@ sac = load_script("sac_mabn.py")
 
 
 def test_setup_torch_sets_the_cublas_variable_before_determinism(monkeypatch):
-    # bug caught: use_deterministic_algorithms(True) before CUBLAS_WORKSPACE_CONFIG is set (cuBLAS raises on CUDA),
-    # or warn_only left off on CUDA
+    # bugs caught: use_deterministic_algorithms(True) before CUBLAS_WORKSPACE_CONFIG is set (cuBLAS raises on CUDA),
+    # warn_only left off on CUDA, determinism's NaN fill of every new tensor left on (a cost on every allocation)
     seen = {}
+    monkeypatch.setattr(torch.utils.deterministic, "fill_uninitialized_memory", True)
 
     def record(mode, warn_only=False):
         seen.update(mode=mode, warn_only=warn_only, cublas=os.environ.get("CUBLAS_WORKSPACE_CONFIG"))
@@ -26,6 +27,7 @@ def test_setup_torch_sets_the_cublas_variable_before_determinism(monkeypatch):
     device = sac.setup_torch(3, cuda=True, deterministic=True)
     assert device.type == "cuda"
     assert seen == {"mode": True, "warn_only": True, "cublas": ":4096:8"}
+    assert torch.utils.deterministic.fill_uninitialized_memory is False
     assert torch.backends.cudnn.deterministic and not torch.backends.cudnn.benchmark
     assert sac.setup_torch(3, cuda=False, deterministic=True).type == "cpu" and seen["warn_only"] is False
     # seeding: the same seed gives the same draws
