@@ -2,6 +2,7 @@
 
     python benchmark/plot.py results/lqr                  # -> results/lqr/plots/
     python benchmark/plot.py results --last 10 --out figs  # every study under results/
+    python benchmark/plot.py results/lqr-modes --configs critic-TTT critic-EEE --lqr-steps 2000 20000 --out figs
 
 Reads every run directory below the folder (a `config.json`, with `summary.json` and TensorBoard events
 next to it), and groups runs by (study, script, env, configuration): the study and configuration come
@@ -404,12 +405,13 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("root", type=Path, help="a folder of runs (searched recursively)")
     parser.add_argument("--out", type=Path, help="where the figures and table.md go (default <root>/plots)")
     parser.add_argument("--last", type=int, default=5, help="evaluations at the end of a run that make its converged return")
+    parser.add_argument("--configs", nargs="+", help="only these configurations (e.g. the LQR landscapes of two of them)")
     parser.add_argument("--include-unfinished", action="store_true", help="also plot and count runs that are running or interrupted")
     parser.add_argument("--lqr-steps", type=int, nargs="+", help="LQR landscape snapshots (steps); default the first and the last")
     args = parser.parse_args(argv)
-    runs = load_runs(args.root)
+    runs = [r for r in load_runs(args.root) if not args.configs or r.config in args.configs]
     if not runs:
-        parser.error(f"no run (config.json) under {args.root}")
+        parser.error(f"no run (config.json) under {args.root}" + (f" of configurations {', '.join(args.configs)}" if args.configs else ""))
     unfinished = [r for r in runs if r.status not in FINISHED]
     if not args.include_unfinished:
         runs = [r for r in runs if r.status in FINISHED]

@@ -598,6 +598,9 @@ def test_plot_leaves_unfinished_runs_out_and_names_them(tmp_path):
     assert "2 unfinished run(s) left out" in (root / "plots" / "table.md").read_text()
     plot.main([str(root), "--include-unfinished"])
     assert row((root / "plots" / "summary.md").read_text())[:2] == ["4", "1"]
+    fake_run(root, "lqr", "ddpg_mabn.py", "LQR-v0", "ETT", 1, {plot.EVAL: evals(-7.0)})
+    plot.main([str(root), "--configs", "ETT"])  # bug caught: --configs ignored
+    assert "| LQR-v0 | TTT |" not in (root / "plots" / "summary.md").read_text()
 
 
 def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic():
