@@ -333,3 +333,17 @@ def test_gpu_speed_says_it_has_no_gpu_and_runs_a_tiny_cpu_version(capsys):
     assert gpu_speed.main(["--device", "cpu", "--smoke", "--scripts", "sac", "--variants", "eager", "graphed"]) == 0
     table = capsys.readouterr().out.splitlines()
     assert [line.split()[:2] for line in table[-2:]] == [["sac", "eager"], ["sac", "graphed"]], table
+
+
+@pytest.mark.parametrize("name", ["ddpg", "sac", "crossq", "drqv2", "sdsac"])
+def test_a_run_may_resume_with_compile_switched_on(name, monkeypatch):
+    # bug caught: --compile (or --cudagraphs) left out of RESUMABLE_FLAGS, so a run started eager could not be resumed
+    # compiled on a faster machine (the same math; only the float rounding differs, as with --cuda)
+    m = script(name)
+    saved = m.asdict(m.Args())
+    monkeypatch.setattr(m, "read_checkpoint", lambda path: {"config": saved, "path": path, "objects": {"buffer": None}, "step": 10})
+    switched = {"compile": True} | ({"cudagraphs": True} if "cudagraphs" in saved else {})
+    args, _ = m.resume_args(m.Args(resume="step_10.pt", **switched))
+    assert all(getattr(args, k) is True for k in switched)
+    with pytest.raises(m.ConfigError, match="--gamma changed"):
+        m.resume_args(m.Args(resume="step_10.pt", gamma=0.5))
