@@ -603,7 +603,7 @@ CHECKPOINT_FORMAT = 2  # bumped whenever the layout or meaning of a checkpoint c
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
-    "compile",  # the same math as eager: floats round differently, as on another device
+    "compile", "cudagraphs",  # the same math as eager: floats round differently, as on another device
     "track",
     "wandb_project_name",
     "wandb_entity",
