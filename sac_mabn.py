@@ -258,15 +258,14 @@ class MemberBatchNorm(nn.BatchNorm1d):
     BatchNorm1d's equations, written for speed on this layout (benchmark/speed.py --profile). T: normalize with the
     batch mean and biased variance, then the affine, as one group norm with a group per feature (the same output and
     gradient, through a CPU kernel 2-3x faster here than batch norm's, whose statistics loop is scalar); the running
-    mean and the unbiased running variance move by `momentum`, PyTorch's convention. E: the running statistics and
-    the affine folded into one scale and shift per feature.
+    mean and the unbiased running variance move by `momentum`, PyTorch's convention. E: batch norm's own
+    kernel with the running statistics (with autograd twice as fast here as folding them into a scale and shift).
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training:
-            scale = self.weight * (self.running_var + self.eps).rsqrt()
-            shift = torch.addcmul(self.bias, self.running_mean, scale, value=-1)
-            return torch.addcmul(shift.view(*x.shape[:2], 1), x, scale.view(*x.shape[:2], 1))
+            x2, stats = x.reshape(1, -1, x.shape[-1]), (self.running_mean, self.running_var)
+            return torch.nn.functional.batch_norm(x2, *stats, self.weight, self.bias, False, 0.0, self.eps).view_as(x)
         y, mean, inv_std = group_norm(x, self.weight, self.bias, self.eps)
         self.update_running_stats(mean, inv_std, x.shape[-1])
         return y

@@ -154,13 +154,15 @@ class OpLog(TorchDispatchMode):
 
 @pytest.mark.parametrize("kind", ["bn", "brn"])
 def test_norm_passes_use_the_fast_kernels(kind):
-    # bug caught: a T pass back on batch norm's kernel, whose statistics loop on a [1, C, batch] tensor is scalar
-    # (2-3x slower here), or E and T passes that copy the activation (a reshape of a non-contiguous view)
+    # bugs caught: a T pass back on batch norm's kernel, whose statistics loop on a [1, C, batch] tensor is scalar
+    # (2-3x slower here); an E pass off it (its eval kernel is elementwise, and with autograd twice as fast as a
+    # scale and shift folded from the running statistics); E and T passes that copy the activation (a reshape of a
+    # non-contiguous view)
     norm = sac.make_norm(sac.NormConfig(kind, brn_warmup_steps=1), 2, 64)
     x = torch.randn(2, 64, 32)
     for mode in ["T", "T", "E"]:  # BatchRenorm: warm-up, then renormalizing
         norm.train(mode == "T")
         with OpLog() as log:
             norm(x)
-        assert "native_batch_norm" not in log.ops and "clone" not in log.ops and "copy_" not in log.ops, log.ops
+        assert ("native_batch_norm" in log.ops) == (mode == "E") and "clone" not in log.ops and "copy_" not in log.ops, log.ops
         assert ("native_group_norm" in log.ops) == (mode == "T")
