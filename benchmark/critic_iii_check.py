@@ -62,11 +62,10 @@ def check_batch(ddpg, args, actor_target, qf_target, obs: torch.Tensor, next_obs
         return a, q
 
     out = {"cond(s,a)": condition(torch.cat([obs, actions], 1))}
-    next_actions, _ = target(next_obs, "E")
+    next_actions, q_e = target(next_obs, "E")
     out["cond(s',a')"] = condition(torch.cat([next_obs, next_actions], 1))
     q_star = torch.as_tensor(ddpg.lqr_q_star(next_obs[:, 0].numpy(), next_actions[:, 0].numpy(), args.gamma))
-    for letter in ("T", "E"):
-        _, q = target(next_obs, letter)
+    for letter, q in (("T", target(next_obs, "T")[1]), ("E", q_e)):
         out[f"target err {letter}"] = float((q - q_star).norm() / q_star.norm())
     # the same target network in T, but normalizing with the statistics of Critic-II's batch (s, a)
     x2, x3 = torch.cat([obs, actions], 1), torch.cat([next_obs, next_actions], 1)
