@@ -25,11 +25,17 @@ return, and where logged the final (last logged) q_star_error, policy_gain_error
 coverage (Maze), each as mean +- std over the runs. Diverged runs stay in: their curve stops with an
 x, their converged value is that of their last evaluations, and the cell and legend say how many
 diverged. Unfinished runs (still running, or interrupted) are partial curves: they are left out of
-every figure and table, and both tables name them, unless --include-unfinished.
+every figure and table, and both tables name them, unless --include-unfinished. With --baseline
+CONFIG, summary.md ends with a two-sided permutation test of each configuration against that one, per
+env and metric (the converged return and each diagnostic): the p-value is the fraction of the ways to
+split the pooled runs into two groups of the same sizes whose means differ at least as much as the
+observed ones (every split up to 20,000 of them, else 20,000 random ones). With n runs a side, the
+smallest p it can give is 2 / C(2n, n): 0.1 for 3 seeds, 0.008 for 5.
 """
 
 import argparse
 import ast
+import itertools
 import json
 import math
 import re
@@ -385,6 +391,47 @@ def summary(runs: list[RunData], last: int) -> str:
     return "\n".join(lines)
 
 
+def permutation_p(a: list[float], b: list[float], max_splits: int = 20_000) -> float:
+    """Two-sided permutation test of mean(a) - mean(b) (see the module docstring)."""
+    pooled, n = np.asarray(a + b, np.float64), len(a)
+    if math.comb(len(pooled), n) <= max_splits:
+        splits = np.array(list(itertools.combinations(range(len(pooled)), n)))
+    else:
+        rng = np.random.default_rng(0)
+        splits = np.array([rng.permutation(len(pooled))[:n] for _ in range(max_splits)])
+    in_a = np.zeros((len(splits), len(pooled)), bool)
+    in_a[np.arange(len(splits))[:, None], splits] = True
+    diffs = (in_a @ pooled) / n - (~in_a @ pooled) / (len(pooled) - n)
+    observed = abs(np.mean(a) - np.mean(b))
+    return float(np.mean(np.abs(diffs) >= observed * (1 - 1e-12)))
+
+
+def tests_against(runs: list[RunData], last: int, baseline: str) -> str:
+    """Markdown: per study, script and env, each configuration's p-value against the baseline's runs, per metric."""
+    lines = [
+        f"\n### Permutation tests against {baseline}\n",
+        "Two-sided p-value of the difference of the means (module docstring); n = runs per side.\n",
+    ]
+    metrics = {"eval return": lambda r: converged(r, last)} | {name: (lambda r, t=tag: final(r, t)) for tag, name in FINAL_METRICS.items()}
+    for (study, script, env_id), group in by(runs, "study", "script", "env_id").items():
+        cells = by(group, "config")
+        if (baseline,) not in cells:
+            continue
+        names = [m for m in metrics if all(metrics[m](r) is not None for r in group)]
+        lines += [
+            f"{study}: {script}, {env_id}\n",
+            "| config | n | " + " | ".join(f"p, {m}" for m in names) + " |",
+            "|---" * (len(names) + 2) + "|",
+        ]
+        base = cells[(baseline,)]
+        for (config,), cell in sorted(cells.items(), key=lambda item: natural(item[0][0])):
+            if config != baseline:
+                p_values = [permutation_p([metrics[m](r) for r in cell], [metrics[m](r) for r in base]) for m in names]
+                lines.append(f"| {config} | {len(cell)} vs {len(base)} | " + " | ".join(f"{p:.3g}" for p in p_values) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def unfinished_note(unfinished: list[RunData], included: bool) -> str:
     """The line both tables end with when some runs have no final status yet."""
     if not unfinished:
@@ -408,6 +455,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--configs", nargs="+", help="only these configurations (e.g. the LQR landscapes of two of them)")
     parser.add_argument("--include-unfinished", action="store_true", help="also plot and count runs that are running or interrupted")
     parser.add_argument("--lqr-steps", type=int, nargs="+", help="LQR landscape snapshots (steps); default the first and the last")
+    parser.add_argument("--baseline", help="a configuration to test every other one against (permutation tests in summary.md)")
     args = parser.parse_args(argv)
     runs = [r for r in load_runs(args.root) if not args.configs or r.config in args.configs]
     if not runs:
@@ -426,7 +474,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
         reward_figures(runs, out) + sweep_figures(runs, out, args.last) + lqr_figures(runs, out, args.lqr_steps) + maze_figures(runs, out)
     )
     (out / "table.md").write_text(table(runs, args.last) + note)
-    (out / "summary.md").write_text(summary(runs, args.last) + note)
+    tests = tests_against(runs, args.last, args.baseline) if args.baseline else ""
+    (out / "summary.md").write_text(summary(runs, args.last) + tests + note)
     written += [out / "table.md", out / "summary.md"]
     for path in written:
         print(path)

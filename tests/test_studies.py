@@ -635,3 +635,35 @@ def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic(
     assert same["target err T@(s,a)"] == pytest.approx(same["target err T"], rel=1e-5)
     assert out["target err T@(s,a)"] != pytest.approx(out["target err T"], rel=1e-3)
     assert check.condition(torch.cat([s, 2 * s + 1], 1)) < 1e-5 < check.condition(torch.cat([s, a], 1))
+
+
+def test_permutation_test_counts_the_splits_and_summary_reports_it(tmp_path):
+    # bugs caught: a one-sided count (p halved where b's mean is above a's), `>` for `>=` (the observed split
+    # itself not counted: p = 0 for fully separated groups), the p-value of a metric computed from another
+    # metric's values, the baseline tested against itself
+    plot = load_script("benchmark/plot.py")
+    # 2 vs 2, fully separated: of the 6 splits, {0,1}|{10,11} and its mirror differ by 10, the rest by <= 1
+    assert plot.permutation_p([0.0, 1.0], [10.0, 11.0]) == pytest.approx(2 / 6)
+    assert plot.permutation_p([10.0, 11.0], [0.0, 1.0]) == pytest.approx(2 / 6)
+    assert plot.permutation_p([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == 1.0
+    # by hand: a = [0, 3], b = [1, 2] have equal means, so every split counts
+    assert plot.permutation_p([0.0, 3.0], [1.0, 2.0]) == 1.0
+    # random splits beyond max_splits agree with the exact count: 6 vs 6 (924 splits) with an obvious shift
+    a, b = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5], [2.0, 3.0, 4.0, 5.0, 6.0, 7.0]
+    exact = plot.permutation_p(a, b)
+    assert plot.permutation_p(a, b, max_splits=500) == pytest.approx(exact, abs=0.01)
+
+    root = tmp_path / "results"
+    evals = lambda v: [(10, v), (20, v)]  # noqa: E731
+    for seed, (ret, cov) in enumerate(((1.0, 0.5), (2.0, 0.5), (3.0, 0.6)), 1):
+        fake_run(root, "maze", "ddpg_mabn.py", "Maze-v0", "Origin", seed, {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]})
+    for seed, (ret, cov) in enumerate(((11.0, 0.5), (12.0, 0.6), (13.0, 0.5)), 1):
+        fake_run(root, "maze", "ddpg_mabn.py", "Maze-v0", "MA-BN", seed, {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]})
+    plot.main([str(root), "--baseline", "Origin"])
+    summary = (root / "plots" / "summary.md").read_text()
+    assert "| config | n | p, eval return | p, coverage |" in summary
+    row = next(li for li in summary.splitlines() if li.startswith("| MA-BN | 3 vs 3 |"))
+    p_return, p_cov = (float(c) for c in row.strip("|").split("|")[2:])
+    assert p_return == pytest.approx(2 / 20)  # fully separated: the observed split and its mirror
+    assert p_cov == pytest.approx(1.0)  # equal means
+    assert "| Origin | 3 vs 3 |" not in summary
