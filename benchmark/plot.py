@@ -21,7 +21,8 @@ run's --exp-name. For each study and script it writes:
 and two tables. `table.md`: the converged return of each configuration (per run the mean of its last
 --last evaluations, then mean +- std over seeds), best mean of each row in bold, like the paper's
 Table 1. `summary.md`: one row per (env, configuration) with n, the diverged runs, the converged
-return, and where logged the final (last logged) q_star_error, policy_gain_error (LQR) and
+return, with --train-window STEPS the mean return of the training episodes that ended in each run's
+last STEPS steps, and where logged the final (last logged) q_star_error, policy_gain_error (LQR) and
 coverage (Maze), each as mean +- std over the runs. Diverged runs stay in: their curve stops with an
 x, their converged value is that of their last evaluations, and the cell and legend say how many
 diverged. Unfinished runs (still running, or interrupted) are partial curves: they are left out of
@@ -40,6 +41,7 @@ import json
 import math
 import re
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,6 +53,7 @@ import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 EVAL = "eval/episodic_return"
+TRAIN = "charts/episodic_return"
 FINISHED = ("completed", "diverged")
 """the statuses of a run that is done; `running` and `interrupted` runs are partial"""
 
@@ -70,6 +73,8 @@ class RunData:
     """the study's flags of the run (study_run.json), budgets included"""
     sweep: str | None = None
     """the flag its study sweeps"""
+    steps: int | None = None
+    """the environment steps it ran (summary.json)"""
 
     @property
     def diverged(self) -> bool:
@@ -111,6 +116,7 @@ def load_runs(root: Path) -> list[RunData]:
                 read_scalars(run_dir),
                 dict(spec.get("flags", [])),
                 spec.get("sweep"),
+                summary.get("steps"),
             )
         )
     return runs
@@ -367,16 +373,37 @@ def natural(text: str) -> list:
     ]
 
 
-def summary(runs: list[RunData], last: int) -> str:
+def train_return(run: RunData, window: int) -> float | None:
+    """The mean return of the training episodes that ended in the run's last `window` steps."""
+    if TRAIN not in run.scalars or run.steps is None:
+        return None
+    steps, values = run.scalars[TRAIN]
+    recent = values[steps >= run.steps - window]
+    return float(recent.mean()) if len(recent) else None
+
+
+def metrics(last: int, train_window: int | None) -> dict[str, tuple[Callable[[RunData], float | None], str]]:
+    """summary.md's per-run values: column name -> (the value of a run, its format)."""
+    columns = {"eval return": (lambda r: converged(r, last), ".2f")}
+    if train_window:
+        columns[f"train return, last {train_window} steps"] = (lambda r: train_return(r, train_window), ".2f")
+    return columns | {name: (lambda r, t=tag: final(r, t), ".3g") for tag, name in FINAL_METRICS.items()}
+
+
+def summary(runs: list[RunData], last: int, train_window: int | None = None) -> str:
     """Markdown: per study and script, one row per (env, configuration)."""
     lines = [
         f"Per configuration: n runs, how many diverged, the converged eval return (per run the mean of its last {last} evaluations), "
-        "and the final (last logged) value of each diagnostic below; mean ± std over the runs (population std), "
+        + (f"the mean return of the training episodes that ended in the last {train_window} steps, " if train_window else "")
+        + "and the final (last logged) value of each diagnostic below; mean ± std over the runs (population std), "
         "'(k of n)' where only k runs have the value. Diverged runs are included.\n"
     ]
     for (study, script), group in by(runs, "study", "script").items():
-        tags = [tag for tag in FINAL_METRICS if any(tag in r.scalars for r in group)]
-        columns = ["env", "config", "n", "diverged", "eval return", *(FINAL_METRICS[t] for t in tags)]
+        # the eval return has a column even where no run has evaluated yet
+        values = {
+            name: m for name, m in metrics(last, train_window).items() if name == "eval return" or any(m[0](r) is not None for r in group)
+        }
+        columns = ["env", "config", "n", "diverged", *values]
         lines += [f"### {study}: {script}\n", "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
         cells = by(group, "env_id", "config")
         envs = list(dict.fromkeys(env_id for env_id, _ in cells))
@@ -384,8 +411,7 @@ def summary(runs: list[RunData], last: int) -> str:
             cell = cells[(env_id, config)]
             n = len(cell)
             row = [env_id, config, str(n), str(sum(r.diverged for r in cell))]
-            row.append(mean_std([v for r in cell if (v := converged(r, last)) is not None], n, ".2f"))
-            row += [mean_std([v for r in cell if (v := final(r, tag)) is not None], n, ".3g") for tag in tags]
+            row += [mean_std([v for r in cell if (v := value(r)) is not None], n, digits) for value, digits in values.values()]
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -406,18 +432,18 @@ def permutation_p(a: list[float], b: list[float], max_splits: int = 20_000) -> f
     return float(np.mean(np.abs(diffs) >= observed * (1 - 1e-12)))
 
 
-def tests_against(runs: list[RunData], last: int, baseline: str) -> str:
+def tests_against(runs: list[RunData], last: int, baseline: str, train_window: int | None = None) -> str:
     """Markdown: per study, script and env, each configuration's p-value against the baseline's runs, per metric."""
     lines = [
         f"\n### Permutation tests against {baseline}\n",
         "Two-sided p-value of the difference of the means (module docstring); n = runs per side.\n",
     ]
-    metrics = {"eval return": lambda r: converged(r, last)} | {name: (lambda r, t=tag: final(r, t)) for tag, name in FINAL_METRICS.items()}
+    values = {name: value for name, (value, _) in metrics(last, train_window).items()}
     for (study, script, env_id), group in by(runs, "study", "script", "env_id").items():
         cells = by(group, "config")
         if (baseline,) not in cells:
             continue
-        names = [m for m in metrics if all(metrics[m](r) is not None for r in group)]
+        names = [m for m in values if all(values[m](r) is not None for r in group)]
         lines += [
             f"{study}: {script}, {env_id}\n",
             "| config | n | " + " | ".join(f"p, {m}" for m in names) + " |",
@@ -426,7 +452,7 @@ def tests_against(runs: list[RunData], last: int, baseline: str) -> str:
         base = cells[(baseline,)]
         for (config,), cell in sorted(cells.items(), key=lambda item: natural(item[0][0])):
             if config != baseline:
-                p_values = [permutation_p([metrics[m](r) for r in cell], [metrics[m](r) for r in base]) for m in names]
+                p_values = [permutation_p([values[m](r) for r in cell], [values[m](r) for r in base]) for m in names]
                 lines.append(f"| {config} | {len(cell)} vs {len(base)} | " + " | ".join(f"{p:.3g}" for p in p_values) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -455,6 +481,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--configs", nargs="+", help="only these configurations (e.g. the LQR landscapes of two of them)")
     parser.add_argument("--include-unfinished", action="store_true", help="also plot and count runs that are running or interrupted")
     parser.add_argument("--lqr-steps", type=int, nargs="+", help="LQR landscape snapshots (steps); default the first and the last")
+    parser.add_argument(
+        "--train-window", type=int, help="add the mean return of the training episodes of each run's last STEPS steps to summary.md"
+    )
     parser.add_argument("--baseline", help="a configuration to test every other one against (permutation tests in summary.md)")
     args = parser.parse_args(argv)
     runs = [r for r in load_runs(args.root) if not args.configs or r.config in args.configs]
@@ -474,8 +503,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
         reward_figures(runs, out) + sweep_figures(runs, out, args.last) + lqr_figures(runs, out, args.lqr_steps) + maze_figures(runs, out)
     )
     (out / "table.md").write_text(table(runs, args.last) + note)
-    tests = tests_against(runs, args.last, args.baseline) if args.baseline else ""
-    (out / "summary.md").write_text(summary(runs, args.last) + tests + note)
+    tests = tests_against(runs, args.last, args.baseline, args.train_window) if args.baseline else ""
+    (out / "summary.md").write_text(summary(runs, args.last, args.train_window) + tests + note)
     written += [out / "table.md", out / "summary.md"]
     for path in written:
         print(path)

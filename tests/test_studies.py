@@ -667,3 +667,25 @@ def test_permutation_test_counts_the_splits_and_summary_reports_it(tmp_path):
     assert p_return == pytest.approx(2 / 20)  # fully separated: the observed split and its mirror
     assert p_cov == pytest.approx(1.0)  # equal means
     assert "| Origin | 3 vs 3 |" not in summary
+
+
+def test_summary_train_return_averages_the_episodes_of_the_last_window(tmp_path):
+    # bugs caught: the window counted from the first step instead of the run's end, episodes ending
+    # exactly at the window's start left out (> for >=), the column missing from the permutation tests
+    plot = load_script("benchmark/plot.py")
+    root = tmp_path / "results"
+    for config, shift in (("Origin", 0.0), ("LN", 100.0)):
+        for seed in (1, 2):
+            episodes = [(s, float(s) + shift + seed) for s in (1000, 2000, 4000, 5000, 6000)]  # the run ends at 6000
+            fake_run(root, "hop", "sac_mabn.py", "Hopper-v4", config, seed, {plot.EVAL: [(6000, 1.0)], plot.TRAIN: episodes})
+            summary_path = next((root / "hop").glob(f"*{config}__{seed}/runs/*/summary.json"))
+            summary_path.write_text(json.dumps(json.loads(summary_path.read_text()) | {"steps": 6000}))
+    plot.main([str(root), "--train-window", "2000", "--baseline", "Origin"])
+    summary = (root / "plots" / "summary.md").read_text()
+    assert "| env | config | n | diverged | eval return | train return, last 2000 steps |" in summary
+    row = next(li for li in summary.splitlines() if li.startswith("| Hopper-v4 | LN |"))
+    # episodes at 4000, 5000, 6000: mean 5000 + 100 + seed, seeds 1 and 2
+    assert [c.strip() for c in row.strip("|").split("|")][5] == "5101.50 ± 0.50"
+    assert "| config | n | p, eval return | p, train return, last 2000 steps |" in summary
+    origin_1 = next(r for r in plot.load_runs(root / "hop") if (r.config, r.seed) == ("Origin", 1))
+    assert plot.train_return(origin_1, 10_000) == pytest.approx(3600 + 1)  # all five episodes
