@@ -313,6 +313,22 @@ STUDIES: dict[str, Study] = {
         ),
         check=True,
     ),
+    # maze-modes' MA-BN split by network: which one's BN gives MA-BN's maze result
+    "maze-networks": Study(
+        "Maze, 30k steps: BN in the actor only (TT) and in the critic only (ETT)",
+        (
+            Grid(
+                "ddpg_mabn.py",
+                ("Maze-v0",),
+                {
+                    "actor-BN": MA_BN | {"critic-norm": "none"},
+                    "critic-BN": MA_BN | {"actor-norm": "none"},
+                },
+                budget=(30_000, 5000, 1000),
+            ),
+        ),
+        check=True,
+    ),
     # the same Pendulum budget as bn-before-linear's (50k steps), plus Origin
     "pendulum-critic-i": Study(
         "DDPG Pendulum-v1, BN before the linear layer: Critic-I E vs T, and Origin",

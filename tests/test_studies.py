@@ -210,7 +210,7 @@ PAPER_STUDIES = {
     "maze": 2,
     "lqr": 3,
 }
-CHECKS = {"lqr-modes": 9, "lqr-smoothing": 4, "maze-modes": 4, "pendulum-critic-i": 3, "sac-hopper": 3, "crossq-hopper": 3}
+CHECKS = {"lqr-modes": 9, "lqr-smoothing": 4, "maze-modes": 4, "maze-networks": 2, "pendulum-critic-i": 3, "sac-hopper": 3, "crossq-hopper": 3}
 
 
 def test_every_study_expands_to_its_grid_and_parses_with_each_script():
@@ -353,6 +353,10 @@ def test_issue_11_checks_have_their_settings():
         "MA-BN-critic-EEE": "EEE",
     }
     assert all(f["actor-modes"] == "TT" and f["actor-norm"] == "bn" for c, f in maze.items() if c != "Origin")
+    networks, envs, _ = cells("maze-networks")
+    assert envs == {"Maze-v0"} and all(f["total-timesteps"] == maze["MA-BN"]["total-timesteps"] for f in networks.values())
+    assert networks["actor-BN"] == maze["MA-BN"] | {"critic-norm": "none"}
+    assert networks["critic-BN"] == maze["MA-BN"] | {"actor-norm": "none"}
 
     pendulum, envs, scripts = cells("pendulum-critic-i")
     assert envs == {"Pendulum-v1"} and scripts == {"ddpg_mabn.py"} and len(studies.expand("pendulum-critic-i")) == 15
