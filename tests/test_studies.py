@@ -315,7 +315,7 @@ def test_appendix_letters_follow_the_paper():
 
 def test_issue_11_checks_have_their_settings():
     # bug caught: a Grid's own budget ignored by expand (30k-step checks run 100k or 1M), the LQR gamma
-    # left out of lqr-modes, or the actor left in BN in the critic-only LQR configurations
+    # left out of lqr-modes, or the actor left in BN in the critic-only LQR configurations (or in maze-networks' critic-BN)
     def cells(name):
         runs = studies.expand(name, seeds=(1,))
         return {r.config: dict(r.flags) for r in runs}, {r.env_id for r in runs}, {r.script for r in runs}
