@@ -335,6 +335,21 @@ STUDIES: dict[str, Study] = {
         (Grid("ddpg_mabn.py", ("Pendulum-v1",), per_mode(CRITIC_I, **{"norm-position": "before-linear"}) | {"Origin": ORIGIN}),),
         check=True,
     ),
+    # pendulum-critic-i's T with buffer_x mixing in Critic-I (Fig. 3's test, on DDPG): does it close T's gap to E?
+    "pendulum-buffer-mix": Study(
+        "DDPG Pendulum-v1, BN before the linear layer: Critic-I T with buffer_x mixing (x = 1, 2, 4, 8), beside T and E",
+        (
+            Grid(
+                "ddpg_mabn.py",
+                ("Pendulum-v1",),
+                per_mode(
+                    CRITIC_I | {f"Critic-I-T-buffer_{x}": {"critic-modes": "TTT", "critic-i-mix-ratio": x} for x in ("1", "2", "4", "8")},
+                    **{"norm-position": "before-linear"},
+                ),
+            ),
+        ),
+        check=True,
+    ),
     "sac-hopper": Study(
         "SAC Hopper-v4, 30k steps: MA-BN vs LN vs Origin",
         (Grid("sac_mabn.py", ("Hopper-v4",), NORMS, budget=(30_000, 5000, 1000)),),

@@ -210,7 +210,7 @@ PAPER_STUDIES = {
     "maze": 2,
     "lqr": 3,
 }
-CHECKS = {"lqr-modes": 9, "lqr-smoothing": 4, "maze-modes": 4, "maze-networks": 2, "pendulum-critic-i": 3, "sac-hopper": 3, "crossq-hopper": 3}
+CHECKS = {"lqr-modes": 9, "lqr-smoothing": 4, "maze-modes": 4, "maze-networks": 2, "pendulum-critic-i": 3, "pendulum-buffer-mix": 6, "sac-hopper": 3, "crossq-hopper": 3}
 
 
 def test_every_study_expands_to_its_grid_and_parses_with_each_script():
@@ -367,6 +367,14 @@ def test_issue_11_checks_have_their_settings():
         "Critic-I-T": ("TTT", "before-linear"),
         "Origin": (None, None),
     }
+
+    mix, envs, _ = cells("pendulum-buffer-mix")
+    assert envs == {"Pendulum-v1"} and {c: mix[c] for c in pendulum if c != "Origin"} == {c: pendulum[c] for c in pendulum if c != "Origin"}
+    assert {c: f.get("critic-i-mix-ratio") for c, f in mix.items() if f["critic-modes"] == "TTT"} == {
+        "Critic-I-T": None,
+        **{f"Critic-I-T-buffer_{x}": x for x in ("1", "2", "4", "8")},
+    }
+    assert all(f["norm-position"] == "before-linear" for f in mix.values())
 
     sac, envs, _ = cells("sac-hopper")
     assert envs == {"Hopper-v4"} and set(sac) == {"MA-BN", "LN", "Origin"}
