@@ -9,6 +9,11 @@ Actor-Critic Algorithms", ICLR 2026), in the order they run:
     actor update:  Actor-I   actor samples a'_t ~ pi(s_t)                 --actor-modes  [0]
                    Critic-I  min of the twin critics on (s_t, a'_t)       --critic-modes [0]
 MA-BN is actor TT, critic ETT. Acting and evaluation always run every network in E mode.
+
+--crossq-style runs the paper's own SAC (the authors' SBX SAC, their default crossq_style): no target critic, so
+Critic-III runs on the online twin critics, and when Critic-II and Critic-III are both T they are one joint pass over
+[(s_t, a_t); (s_{t+1}, a_{t+1})], normalized with the statistics of both halves. README.md, "The paper's SAC runs",
+gives the command with every value of the authors' runs.
 """
 
 import copy
@@ -83,6 +88,8 @@ class Args:
     """learning rate of the critics"""
     optimizer: Literal["adam", "sgd"] = "adam"
     """optimizer of actor and critics (the paper's SGD study is plain SGD); alpha always uses Adam"""
+    adam_beta1: float = 0.9
+    """Adam's beta1 for actor and critics (the temperature's Adam keeps 0.9)"""
     policy_frequency: int = 2
     """the actor is updated this many times every this many steps (delayed, as in CleanRL)"""
     target_network_frequency: int = 1
@@ -95,6 +102,16 @@ class Args:
     """hidden layer widths of the actor"""
     critic_hidden: tuple[int, ...] = (256, 256)
     """hidden layer widths of each critic"""
+    log_std_bounds: tuple[float, float] = (-5.0, 2.0)
+    """the actor's log-std range"""
+    log_std_clip: bool = False
+    """clip the log-std to --log-std-bounds instead of squashing it into them with a tanh"""
+    log_prob: Literal["cleanrl", "sbx"] = "cleanrl"
+    """log pi of the action scaled to the env's bounds, tanh correction log(scale (1 - y^2) + 1e-6) (cleanrl); or
+    of the tanh output in [-1, 1] with the exact correction (sbx); it sets the entropy the temperature tunes"""
+    crossq_style: bool = False
+    """no target critic: Critic-III on the online critics, one joint pass with Critic-II when both are T (then
+    --tau, --target-network-frequency and --target-norm-stats do nothing)"""
 
     actor_modes: ActorModes = "TT"
     """BN modes of Actor-I and Actor-II (T = batch statistics, E = running statistics)"""
@@ -197,6 +214,7 @@ def check_args(args: Args) -> None:
         ("--tau", args.tau, "(0, 1]"),
         ("--policy-lr", args.policy_lr, "(0, inf)"),
         ("--q-lr", args.q_lr, "(0, inf)"),
+        ("--adam-beta1", args.adam_beta1, "[0, 1)"),
         ("--alpha", args.alpha, "(0, inf)"),
         ("--bn-momentum", args.bn_momentum, "(0, 1]"),
         ("--bn-eps", args.bn_eps, "(0, inf)"),
@@ -205,6 +223,9 @@ def check_args(args: Args) -> None:
         ("--brn-dmax", args.brn_dmax, "[0, inf)"),
     ):
         check_range(flag, value, interval)
+    low, high = args.log_std_bounds
+    if not -math.inf < low < high < math.inf:
+        raise ConfigError(f"--log-std-bounds must be two finite numbers, low < high, got {low} {high}.")
     for flag, width in [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]:
         if width < 1:
             raise ConfigError(f"{flag} widths must be positive, got {width}.")
@@ -773,32 +794,46 @@ class Progress:
 # ---- end of pasted block: run setup and console ----
 
 
-LOG_STD_MAX, LOG_STD_MIN = 2.0, -5.0
-
-
 class Actor(nn.Module):
-    """Tanh-squashed Gaussian policy, scaled to the action bounds."""
+    """Tanh-squashed Gaussian policy, scaled to the action bounds. By default CleanRL's: log-std tanh-squashed into
+    [-5, 2], log pi of the scaled action. The authors' SBX actor clips the log-std to [-20, 2] and takes log pi of the
+    tanh output in [-1, 1] (--log-std-bounds -20 2 --log-std-clip --log-prob sbx)."""
 
-    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: NormConfig):
+    def __init__(
+        self,
+        env: gym.Env,
+        hidden: tuple[int, ...],
+        norm: NormConfig,
+        log_std_bounds: tuple[float, float] = (-5.0, 2.0),
+        log_std_clip: bool = False,
+        log_prob: str = "cleanrl",
+    ):
         super().__init__()
         obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
         self.net = MLP(obs_dim, hidden, 2 * act_dim, norm)
         high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
         self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
         self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
+        self.log_std_bounds, self.log_std_clip, self.unit_log_prob = log_std_bounds, log_std_clip, log_prob == "sbx"
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
-        return mean, log_std
+        low, high = self.log_std_bounds
+        if self.log_std_clip:
+            return mean, log_std.clamp(low, high)
+        return mean, low + 0.5 * (high - low) * (torch.tanh(log_std) + 1)
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparameterized action and its log-probability (with the tanh correction)."""
         mean, log_std = self(obs)
         noise = torch.randn_like(mean)
-        y = torch.tanh(mean + log_std.exp() * noise)
+        u = mean + log_std.exp() * noise
+        y = torch.tanh(u)
         log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)
-        log_prob = log_prob - torch.log(self.action_scale * (1 - y.square()) + 1e-6)
+        if self.unit_log_prob:  # log(1 - tanh(u)^2), written so that it stays finite where tanh saturates
+            log_prob = log_prob - 2 * (math.log(2) - u - nn.functional.softplus(-2 * u))
+        else:
+            log_prob = log_prob - torch.log(self.action_scale * (1 - y.square()) + 1e-6)
         return y * self.action_scale + self.action_bias, log_prob.sum(-1)
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
@@ -878,24 +913,36 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
     if args.optimizer == "sgd":
         return torch.optim.SGD(params, lr=lr, foreach=True)
     # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
-    return torch.optim.Adam(params, lr=lr, fused=True, capturable=args.cudagraphs and torch.cuda.is_available())
+    capturable = args.cudagraphs and torch.cuda.is_available()
+    return torch.optim.Adam(params, lr=lr, betas=(args.adam_beta1, 0.999), fused=True, capturable=capturable)
 
 
 def critic_passes(
-    data: Batch, actor: Actor, qf: TwinCritic, qf_target: TwinCritic, alpha: torch.Tensor, args: Args
+    data: Batch, actor: Actor, qf: TwinCritic, qf_target: TwinCritic | None, alpha: torch.Tensor, args: Args
 ) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic).
+    Without a target critic (--crossq-style, qf_target None) Critic-III runs on the online critics."""
     with torch.no_grad():
         # Actor-II: the current policy's next action
         set_mode(actor, args.actor_modes[1])
         next_actions, next_log_pi = actor.sample(data.next_obs)
-        # Critic-III: soft target y = r + gamma * (1 - done) * (min_k Q_target_k(s', a') - alpha log pi)
-        set_mode(qf_target, args.critic_modes[2])
-        next_q = qf_target(data.next_obs, next_actions).min(0).values - alpha * next_log_pi
-        target = data.rewards + args.gamma * (1 - data.terminations) * next_q
-    # Critic-II: both critics regress on the buffer's (s_t, a_t)
-    set_mode(qf, args.critic_modes[1])
-    q = qf(data.obs, data.actions)
+    if qf_target is None and args.critic_modes[1:] == "TT":
+        # Critic-II and Critic-III as one T pass over [(s_t, a_t); (s_{t+1}, a_{t+1})] (CrossQ's joint pass): both
+        # halves are normalized with the statistics of the whole batch, and the running statistics move once
+        set_mode(qf, "T")
+        q_both = qf(torch.cat([data.obs, data.next_obs]), torch.cat([data.actions, next_actions]))
+        q, q_next = q_both[:, : len(data.obs)], q_both[:, len(data.obs) :].detach()
+    else:
+        with torch.no_grad():
+            # Critic-III: the target critics (the online ones under --crossq-style) on (s_{t+1}, a_{t+1})
+            critic_iii = qf if qf_target is None else qf_target
+            set_mode(critic_iii, args.critic_modes[2])
+            q_next = critic_iii(data.next_obs, next_actions)
+        # Critic-II: both critics regress on the buffer's (s_t, a_t)
+        set_mode(qf, args.critic_modes[1])
+        q = qf(data.obs, data.actions)
+    # soft target y = r + gamma * (1 - done) * (min_k Q_k(s', a') - alpha log pi)
+    target = data.rewards + args.gamma * (1 - data.terminations) * (q_next.min(0).values - alpha * next_log_pi)
     qf_loss = (q - target).square().mean(1).sum()
     qf_loss.backward(inputs=list(qf.parameters()))
     # losses/qf_loss is the summed loss that is minimized (CleanRL logs half of it), qf_values the mean over both critics
@@ -906,7 +953,7 @@ def update_critic(
     data: Batch,
     actor: Actor,
     qf: TwinCritic,
-    qf_target: TwinCritic,
+    qf_target: TwinCritic | None,
     alpha: torch.Tensor,
     q_optimizer: torch.optim.Optimizer,
     args: Args,
@@ -1081,10 +1128,10 @@ def main(args: Args) -> dict:
         args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
     )
 
-    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
+    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm), args.log_std_bounds, args.log_std_clip, args.log_prob)
+    actor = actor.to(device)
     qf = TwinCritic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    qf_target = copy.deepcopy(qf)
-    qf_target.requires_grad_(False)
+    qf_target = None if args.crossq_style else copy.deepcopy(qf).requires_grad_(False)
     q_optimizer = make_optimizer(qf.parameters(), args, args.q_lr)
     actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
     target_entropy = -float(math.prod(env.action_space.shape))
@@ -1120,7 +1167,8 @@ def main(args: Args) -> dict:
     summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
     start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
     metrics: dict[str, torch.Tensor] = {}
-    objects = {"actor": actor, "qf": qf, "qf_target": qf_target, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
+    objects = {"actor": actor, "qf": qf, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
+    objects |= {"qf_target": qf_target} if qf_target is not None else {}
     objects |= {"log_alpha": log_alpha, "alpha": alpha} | ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {})
     objects |= {"buffer": rb} if args.checkpoint_buffer else {}
     start_step, eval_due = 0, False
@@ -1192,7 +1240,7 @@ def main(args: Args) -> dict:
                     for _ in range(args.policy_frequency):
                         mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
                         metrics |= actor_step(data, mix)  # update_actor
-                if global_step % args.target_network_frequency == 0:
+                if qf_target is not None and global_step % args.target_network_frequency == 0:
                     update_target(qf, qf_target, args.tau, args.target_norm_stats)
                 summary["updates"] += 1
 
@@ -1236,7 +1284,8 @@ def main(args: Args) -> dict:
             json.dump(summary, f, indent=2)
         if args.save_model:
             torch.save(
-                {"actor": actor.state_dict(), "qf": qf.state_dict(), "qf_target": qf_target.state_dict(), "log_alpha": log_alpha.detach()},
+                {"actor": actor.state_dict(), "qf": qf.state_dict(), "log_alpha": log_alpha.detach()}
+                | ({"qf_target": qf_target.state_dict()} if qf_target is not None else {}),
                 os.path.join(run_dir, "model.pt"),
             )
         env.close()

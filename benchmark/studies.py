@@ -76,6 +76,32 @@ RUN_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 ORIGIN = {"actor-norm": "none", "critic-norm": "none"}
 MA_BN = {"actor-norm": "bn", "critic-norm": "bn", "actor-modes": "TT", "critic-modes": "ETT"}
 LN = {"actor-norm": "ln", "critic-norm": "ln"}
+# The paper's SAC (Fig. 5 right): the authors' SBX SAC as their CrossQ/train.py runs it with -algo sac and their
+# Humanoid_*_SAC.sh scripts; README.md, "The paper's SAC runs", traces every value. Their budget: 5M steps, an
+# evaluation every 5M // 300 steps (PAPER_SAC_BUDGET).
+PAPER_SAC = {
+    "crossq-style": "",
+    "actor-norm": "bn",
+    "critic-norm": "bn",
+    "actor-modes": "TT",
+    "critic-modes": "ETT",
+    "norm-position": "before-linear",
+    "bn-momentum": "0.01",
+    "policy-lr": "1e-3",
+    "q-lr": "1e-3",
+    "adam-beta1": "0.5",
+    "policy-frequency": "1",
+    "actor-hidden": "256 256",
+    "critic-hidden": "256 256",
+    "log-std-bounds": "-20 2",
+    "log-std-clip": "",
+    "log-prob": "sbx",
+    "batch-size": "256",
+    "buffer-size": "1000000",
+    "gamma": "0.99",
+    "eval-episodes": "1",
+}
+PAPER_SAC_BUDGET = (5_000_000, 5000, 16_666)
 
 
 @dataclass(frozen=True)
@@ -195,13 +221,21 @@ STUDIES: dict[str, Study] = {
             ),
         ),
     ),
-    # the paper isolates the actor by disabling BN in the critic (DrQ-v2, SAC); for CrossQ the
-    # appendix only varies the actor's BRN modes, so its critic keeps BRN (ETT)
+    # the paper's text isolates the actor by disabling BN in the critic (DrQ-v2, SAC); the authors' SAC scripts
+    # (Humanoid_*_SAC.sh) keep the critic's BN on (-bn 1 -bn_mode bn, critic ETT): the SAC cells follow the scripts,
+    # with the text's critic without norm as the named variant "<modes>+critic-none". For CrossQ the appendix only
+    # varies the actor's BRN modes, so its critic keeps BRN (ETT)
     "actor": Study(
         "Fig. 5 (DrQ-v2 on DMC, SAC on MuJoCo) and appendix G (CrossQ): actor TT / TE / ET / Origin",
         (
             Grid("drqv2_mabn.py", DMC3, per_mode(ACTOR, **{"critic-norm": "none"})),
-            Grid("sac_mabn.py", MUJOCO2, per_mode(ACTOR, **{"critic-norm": "none"})),
+            Grid(
+                "sac_mabn.py",
+                MUJOCO2,
+                {label: PAPER_SAC | flags for label, flags in ACTOR.items()}
+                | {f"{label}+critic-none": PAPER_SAC | flags | {"critic-norm": "none"} for label, flags in ACTOR.items()},
+                budget=PAPER_SAC_BUDGET,
+            ),
             Grid("crossq_mabn.py", MUJOCO2, ACTOR),
         ),
     ),

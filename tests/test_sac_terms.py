@@ -61,7 +61,7 @@ def make_nets(args):
     """Actor, twin critic and a target critic perturbed away from it (parameters and running statistics); every
     norm layer with running statistics and affine parameters far from their initial 0, 1."""
     torch.manual_seed(0)
-    actor = sac.Actor(SPACES, args.actor_hidden, sac.norm_config(args, args.actor_norm))
+    actor = sac.Actor(SPACES, args.actor_hidden, sac.norm_config(args, args.actor_norm), args.log_std_bounds, args.log_std_clip, args.log_prob)
     qf = sac.TwinCritic(SPACES, args.critic_hidden, sac.norm_config(args, args.critic_norm))
     qf_target = copy.deepcopy(qf)
     with torch.no_grad():
@@ -341,6 +341,9 @@ REFUSED = [
     ({"learning_starts": -1}, "--learning-starts must be in [0, inf)"),
     ({"policy_lr": 0.0}, "--policy-lr must be in (0, inf)"),
     ({"q_lr": -1e-3}, "--q-lr must be in (0, inf)"),
+    ({"adam_beta1": 1.0}, "--adam-beta1 must be in [0, 1)"),
+    ({"log_std_bounds": (2.0, -20.0)}, "--log-std-bounds must be two finite numbers, low < high"),
+    ({"log_std_bounds": (-math.inf, 2.0)}, "--log-std-bounds must be two finite numbers, low < high"),
     ({"policy_frequency": 0}, "--policy-frequency must be positive"),
     ({"target_network_frequency": 0}, "--target-network-frequency must be positive"),
     ({"alpha": 0.0}, "--alpha must be in (0, inf)"),
@@ -359,12 +362,12 @@ REFUSED = [
     ({"checkpoint_freq": -1}, "--checkpoint-freq must be >= 0"),
 ]
 ACCEPTED = {"gamma": [0.0, 1.0], "tau": [1.0], "bn_momentum": [1.0], "seed": [0], "learning_starts": [0], "brn_rmax": [1.0]}
-ACCEPTED |= {"brn_dmax": [0.0], "brn_warmup_steps": [0], "checkpoint_freq": [0], "critic_i_mix_ratio": [0]}
+ACCEPTED |= {"brn_dmax": [0.0], "brn_warmup_steps": [0], "checkpoint_freq": [0], "critic_i_mix_ratio": [0], "adam_beta1": [0.0]}
 
 
 def test_every_numeric_flag_has_a_range_check():
     # bug caught: a new numeric flag (or an existing one) without a range check in check_args
-    numeric = {f.name for f in dataclasses.fields(sac.Args) if f.type in (int, float, float | None, tuple[int, ...])}
+    numeric = {f.name for f in dataclasses.fields(sac.Args) if f.type in (int, float, float | None, tuple[int, ...], tuple[float, float])}
     assert numeric == {k for flags, _ in REFUSED for k in flags} - {"actor_norm", "critic_norm"}
 
 
@@ -397,3 +400,95 @@ def test_cli_range_refusal_exits_1_with_one_sentence_and_no_run_dir(flag, value,
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines() == [f"error: {sentence}"]
     assert not (tmp_path / "runs").exists()
+
+
+# ---- --crossq-style: the paper's SAC (the authors' SBX SAC), no target critic ----
+
+
+def sample_by_hand_sbx(actor: nn.Module, obs: torch.Tensor, mode: str, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The authors' SBX actor: log-std clipped to [-20, 2]; log pi of the tanh output in [-1, 1], tanh correction
+    log(1 - tanh(u)^2) exact (computed in float64, far from saturation here); the action then scaled to the bounds."""
+    mean, log_std = mlp_by_hand(actor.net, obs, mode)[0].chunk(2, dim=-1)
+    log_std = torch.clamp(log_std, -20, 2)
+    u = mean + log_std.exp() * noise
+    log_det = torch.log1p(-torch.tanh(u.double()).square()).float()
+    log_pi = (torch.distributions.Normal(mean, log_std.exp()).log_prob(u) - log_det).sum(-1)
+    return torch.tanh(u) * (HIGH - LOW) / 2 + (HIGH + LOW) / 2, log_pi
+
+
+SBX_ACTOR = {"log_std_bounds": (-20.0, 2.0), "log_std_clip": True, "log_prob": "sbx"}
+
+
+def test_sbx_actor_clips_the_log_std_and_takes_log_pi_of_the_unit_action():
+    # bugs caught: the log std tanh-squashed under --log-std-clip (a raw log std of 3 stays in (-20, 2) by tanh,
+    # the clip gives 2); the tanh correction with the action scale under --log-prob sbx (sum log scale != 0 here);
+    # the bounds ignored (CleanRL's -5 kept: a raw log std of -8 is then -5)
+    args = tiny_args(actor_norm="none", **SBX_ACTOR)
+    actor, _, _ = make_nets(args)
+    with torch.no_grad():
+        actor.net.net[-1].bias[0, 2:] += torch.tensor([[3.0], [-8.0]])  # one log std above 2, one below -5
+    obs = torch.randn(B, 3)
+    torch.manual_seed(3)
+    action, log_pi = actor.sample(obs)
+    torch.manual_seed(3)
+    want_action, want_log_pi = sample_by_hand_sbx(actor, obs, "E", script_noise())
+    torch.testing.assert_close(action, want_action)
+    torch.testing.assert_close(log_pi, want_log_pi)
+    assert (actor(obs)[1][:, 0] == 2).all()  # clipped at the upper bound
+
+
+def count_forwards(net: nn.Module) -> list[int]:
+    """The batch size of each forward of `net` from now on."""
+    sizes: list[int] = []
+    net.register_forward_pre_hook(lambda mod, inputs: sizes.append(len(inputs[0])))
+    return sizes
+
+
+@pytest.mark.parametrize("actor_modes, critic_modes", [("TT", "ETT"), ("ET", "TTT"), ("TE", "ETE"), ("EE", "EEE")])
+def test_crossq_style_target_runs_on_the_online_critic(actor_modes, critic_modes):
+    # bugs caught: Critic-II and Critic-III as two T passes (each half with its own statistics) where both are T; the
+    # target half not detached (its gradient enters the loss); Critic-III on a copy of the critic from before the
+    # run; two forwards per critic update in the joint case; the joint pass used where Critic-III is E (it would then
+    # run in T); Actor-II on s_t; the entropy term's sign; min over the twins replaced by max
+    args = tiny_args(actor_modes=actor_modes, critic_modes=critic_modes, crossq_style=True, **SBX_ACTOR)
+    actor, qf, _ = make_nets(args)
+    data = make_batch()
+    actor0, qf0 = copy.deepcopy(actor), copy.deepcopy(qf)
+    sizes = count_forwards(qf)
+    torch.manual_seed(7)
+    metrics = sac.update_critic(data, actor, qf, None, torch.tensor(ALPHA), torch.optim.SGD(qf.parameters(), lr=LR), args)
+    torch.manual_seed(7)
+    with torch.no_grad():
+        next_actions, next_log_pi = sample_by_hand_sbx(actor0, data.next_obs, actor_modes[1], script_noise())
+    now, later = torch.cat([data.obs, data.actions], 1), torch.cat([data.next_obs, next_actions], 1)
+    if critic_modes[1:] == "TT":  # one pass, both halves normalized with the joint batch's statistics
+        assert sizes == [2 * B]
+        q_both = mlp_by_hand(qf0.net, torch.cat([now, later]), "T")[..., 0]
+        q, q_next = q_both[:, :B], q_both[:, B:].detach()
+    else:  # Critic-III (E here: the running statistics as they were) then Critic-II
+        assert sizes == [B, B]
+        with torch.no_grad():
+            q_next = mlp_by_hand(qf0.net, later, critic_modes[2])[..., 0]
+        q = mlp_by_hand(qf0.net, now, critic_modes[1])[..., 0]
+    y = data.rewards + GAMMA * (1 - data.terminations) * (torch.minimum(q_next[0], q_next[1]) - ALPHA * next_log_pi)
+    loss = F.mse_loss(q[0], y) + F.mse_loss(q[1], y)
+    torch.testing.assert_close(metrics["losses/qf_loss"], loss.detach())
+    grads = torch.autograd.grad(loss, list(qf0.parameters()))
+    for new, old, g in zip(qf.parameters(), qf0.parameters(), grads, strict=True):
+        torch.testing.assert_close(new.detach(), old.detach() - LR * g)
+
+
+def test_crossq_style_run_has_no_target_critic_and_resumes(tmp_path, monkeypatch):
+    # bugs caught: --crossq-style still building (and Polyak-averaging, checkpointing) a target critic; a checkpoint
+    # that a --crossq-style run cannot restore
+    monkeypatch.chdir(tmp_path)
+    flags = {"env_id": "SacTermsPendulum-v0", "total_timesteps": 60, "learning_starts": 20, "batch_size": 16, "eval_freq": 60}
+    flags |= {"eval_episodes": 1, "actor_hidden": (8,), "critic_hidden": (8,), "checkpoint_freq": 40, "crossq_style": True}
+    calls = []
+    monkeypatch.setattr(sac, "update_target", lambda *a: calls.append(a))
+    summary = sac.main(sac.Args(**flags))
+    assert summary["status"] == "completed" and calls == []
+    ckpt = torch.load(next((tmp_path / summary["run_dir"] / "checkpoints").glob("step_40.pt")), weights_only=False)
+    assert "qf_target" not in ckpt["objects"] and "qf" in ckpt["objects"]
+    resumed = sac.main(sac.Args(resume=str(tmp_path / summary["run_dir"] / "checkpoints" / "step_40.pt")))
+    assert resumed["status"] == "completed"

@@ -200,7 +200,7 @@ PAPER_STUDIES = {
     "buffer-size": 3 * 8,
     "buffer-mix": 3 * 5,
     "critic-iii": 3 * 4,
-    "actor": 3 * 4 + 2 * 4 + 2 * 4,
+    "actor": 3 * 4 + 2 * 8 + 2 * 4,
     "dmc-norms": 8 * 3,
     "lr-adam": 3 * 12,
     "lr-sgd": 3 * 15,
@@ -232,7 +232,12 @@ def test_every_study_expands_to_its_grid_and_parses_with_each_script():
             assert args.total_timesteps == int(flags["total-timesteps"]) > args.learning_starts
             for flag, value in flags.items():
                 field_value = getattr(args, flag.replace("-", "_"))
-                assert str(field_value) == value or field_value == type(field_value)(value), (name, flag)
+                if isinstance(field_value, bool):  # a boolean flag is given alone, without a value
+                    assert value == "" and field_value, (name, flag)
+                elif isinstance(field_value, tuple):  # a tuple's values are space-separated
+                    assert field_value == tuple(type(v)(x) for v, x in zip(field_value, value.split(), strict=True)), (name, flag)
+                else:
+                    assert str(field_value) == value or field_value == type(field_value)(value), (name, flag)
     # a few cells the paper names
     mix = {r.config: dict(r.flags) for r in studies.expand("buffer-mix", seeds=(1,))}
     assert mix["Critic-I-T-buffer_2"]["critic-i-mix-ratio"] == "2" and mix["Critic-I-E"]["critic-modes"] == "ETT"
@@ -280,7 +285,8 @@ def test_quadruped_run_gets_drqv2s_100k_buffer_in_every_study(capsys, tmp_path):
                 expected = run.config.split("buffer")[-1] if name == "buffer-size" else "100000"
                 assert flags["buffer-size"] == expected, (name, run.config)
             else:
-                assert name == "buffer-size" or "buffer-size" not in flags, (name, run.config)
+                # (the paper's SAC cells name the authors' 1M buffer, their script's value, explicitly)
+                assert name == "buffer-size" or "buffer-size" not in flags or run.script == "sac_mabn.py", (name, run.config)
     sweep = {r.config: dict(r.flags)["buffer-size"] for r in studies.expand("buffer-size", seeds=(1,)) if r.env_id == "quadruped_run"}
     assert sorted(set(sweep.values()), key=int) == ["100000", "250000", "500000", "1000000"]
 
