@@ -124,6 +124,34 @@ def test_every_step_runs_in_its_mode(name, actor_modes, critic_modes):
             assert [c for _, c, _ in layer_log] == [x == "T" for x in letters], f"{net_name}: running stats must move exactly in T passes"
 
 
+@pytest.mark.parametrize("actor_modes", ACTOR_MODES)
+@pytest.mark.parametrize("critic_modes", CRITIC_MODES)
+def test_sac_crossq_style_every_step_runs_in_its_mode(actor_modes, critic_modes):
+    # bugs caught: under --crossq-style, Critic-II and Critic-III as two passes where both are T, or one joint pass
+    # where they differ or are both E; a pass reading the wrong letter; Critic-III in T not moving the online
+    # critic's running statistics (it is the online critic: no target network)
+    torch.manual_seed(0)
+    args = tiny_args("sac", actor_modes=actor_modes, critic_modes=critic_modes, crossq_style=True)
+    nets = build("sac", args)
+    del nets["qf_target"]
+    log = record_norm_forwards(nets, sac.MemberBatchNorm)
+    log_alpha = torch.zeros((), requires_grad=True)
+    alpha = log_alpha.detach().exp()
+    data = random_batch(sac)
+    sac.update_critic(data, nets["actor"], nets["qf"], None, alpha, sac.make_optimizer(nets["qf"].parameters(), args, 1e-3), args)
+    a_opt = sac.make_optimizer(nets["actor"].parameters(), args, 1e-3)
+    sac.update_actor(data, None, nets["actor"], nets["qf"], log_alpha, alpha, a_opt, torch.optim.Adam([log_alpha]), -2.0, args)
+    joint = critic_modes[1:] == "TT"
+    expected = {
+        "actor": [(actor_modes[1], B), (actor_modes[0], B)],
+        "qf": ([("T", 2 * B)] if joint else [(critic_modes[2], B), (critic_modes[1], B)]) + [(critic_modes[0], B)],
+    }
+    for net_name, passes in expected.items():
+        for layer_log in log[net_name]:
+            assert [(t, n) for t, _, n in layer_log] == [(x == "T", n) for x, n in passes], (net_name, layer_log)
+            assert [c for _, c, _ in layer_log] == [x == "T" for x, _ in passes], f"{net_name}: running stats must move exactly in T passes"
+
+
 class RecordSteps(gym.Wrapper):
     """Keeps each step's observation, action and reward, and where episodes end."""
 

@@ -492,3 +492,70 @@ def test_crossq_style_run_has_no_target_critic_and_resumes(tmp_path, monkeypatch
     assert "qf_target" not in ckpt["objects"] and "qf" in ckpt["objects"]
     resumed = sac.main(sac.Args(resume=str(tmp_path / summary["run_dir"] / "checkpoints" / "step_40.pt")))
     assert resumed["status"] == "completed"
+
+
+# The authors' values (monster476/ma-bn: CrossQ/train.py with -algo sac, CrossQ/scripts/Humanoid_TT_SAC.sh,
+# CrossQ/sbx/sac/sac.py and policies.py), written out here from their code, not from our recipe.
+AUTHORS_SAC = {
+    "crossq_style": True,  # -crossq_style 1 (default): tau 1.0, joint forward pass
+    "actor_modes": "TT",  # -update_mode TTETT
+    "critic_modes": "ETT",
+    "actor_norm": "bn",  # -actor_use_bn True -bn_mode bn
+    "critic_norm": "bn",  # -bn default True
+    "norm_position": "before-linear",  # BN on the input and before every Dense
+    "bn_momentum": 1 - 0.99,  # -bn_momentum 0.99 (flax)
+    "policy_lr": 1e-3,  # -lr
+    "q_lr": 1e-3,
+    "adam_beta1": 0.5,  # -adam_b1
+    "policy_frequency": 1,  # -policy_delay
+    "actor_hidden": (256, 256),
+    "critic_hidden": (256, 256),  # -n_neurons 256
+    "log_std_bounds": (-20.0, 2.0),
+    "log_std_clip": True,
+    "log_prob": "sbx",
+    "autotune": True,  # ent_coef "auto"
+    "batch_size": 256,
+    "buffer_size": 1_000_000,
+    "gamma": 0.99,
+    "learning_starts": 5000,
+    "total_timesteps": 5_000_000,  # -total_timesteps 5e6
+    "eval_freq": 5_000_000 // 300,  # eval_freq = 5_000_000 // log_freq
+    "eval_episodes": 1,
+}
+
+
+def readme_recipe() -> list[str]:
+    import re
+    import shlex
+
+    from conftest import ROOT
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("## The paper's SAC runs") :]
+    command = shlex.split(re.search(r"```bash\n(.*?)```", section, re.S).group(1))
+    assert command[:2] == ["python", "sac_mabn.py"]
+    return command[2:]
+
+
+def test_readme_recipe_is_the_authors_sac():
+    # bugs caught: a value of the recipe that differs from the authors' code (e.g. CleanRL's --policy-frequency 2 or
+    # momentum 0.1 left in); the actor study's SAC cells drifting away from the recipe
+    import sys
+
+    import tyro
+    from conftest import ROOT
+
+    args = tyro.cli(sac.Args, args=readme_recipe())
+    assert args.env_id == "Humanoid-v4"
+    for field, value in AUTHORS_SAC.items():
+        assert getattr(args, field) == pytest.approx(value), field
+    sys.path.insert(0, str(ROOT / "benchmark"))
+    import studies
+
+    for run in studies.expand("actor", seeds=(1,)):
+        if run.script == "sac_mabn.py" and run.config in ("TT", "TE", "ET", "Origin"):
+            cell = tyro.cli(sac.Args, args=run.argv()[1:])
+            expected = AUTHORS_SAC | {"actor_modes": run.config if run.config != "Origin" else "TT"}
+            expected |= {"actor_norm": "none"} if run.config == "Origin" else {}  # WOACTORBN: no -actor_use_bn
+            for field, value in expected.items():
+                assert getattr(cell, field) == pytest.approx(value), (run.config, field)
