@@ -210,7 +210,17 @@ PAPER_STUDIES = {
     "maze": 2,
     "lqr": 3,
 }
-CHECKS = {"lqr-modes": 9, "lqr-smoothing": 4, "maze-modes": 4, "maze-networks": 2, "pendulum-critic-i": 3, "pendulum-buffer-mix": 6, "sac-hopper": 3, "crossq-hopper": 3}
+CHECKS = {
+    "lqr-modes": 9,
+    "lqr-smoothing": 4,
+    "maze-modes": 4,
+    "maze-networks": 2,
+    "pendulum-critic-i": 3,
+    "pendulum-buffer-mix": 6,
+    "sac-actor-walker": 4,
+    "sac-hopper": 3,
+    "crossq-hopper": 3,
+}
 
 
 def test_every_study_expands_to_its_grid_and_parses_with_each_script():
@@ -219,7 +229,8 @@ def test_every_study_expands_to_its_grid_and_parses_with_each_script():
     parsed = {}
     for name, n_cells in (PAPER_STUDIES | CHECKS).items():
         runs = studies.expand(name)
-        assert len(runs) == n_cells * 5 and {r.seed for r in runs} == {1, 2, 3, 4, 5}
+        seeds = set(studies.STUDIES[name].seeds)
+        assert len(runs) == n_cells * len(seeds) and seeds <= {1, 2, 3, 4, 5} and {r.seed for r in runs} == seeds
         assert len({r.name for r in runs}) == len(runs)  # one folder per run
         for run in runs:
             assert (ROOT / run.script).exists()
@@ -381,6 +392,22 @@ def test_issue_11_checks_have_their_settings():
         **{f"Critic-I-T-buffer_{x}": x for x in ("1", "2", "4", "8")},
     }
     assert all(f["norm-position"] == "before-linear" for f in mix.values())
+
+    walker, envs, scripts = cells("sac-actor-walker")
+    assert envs == {"Walker2d-v4"} and scripts == {"sac_mabn.py"} and studies.STUDIES["sac-actor-walker"].seeds == (1, 2, 3)
+    assert all((f["total-timesteps"], f["learning-starts"], f["eval-episodes"]) == ("20000", "5000", "5") for f in walker.values())
+    assert all(
+        {k: v for k, v in f.items() if k not in ("actor-modes", "actor-norm", "eval-episodes")}
+        == {k: v for k, v in studies.PAPER_SAC.items() if k not in ("actor-modes", "actor-norm", "eval-episodes")}
+        | {k: f[k] for k in ("total-timesteps", "learning-starts", "eval-freq")}
+        for f in walker.values()
+    )
+    assert {c: (f["actor-modes"], f["actor-norm"]) for c, f in walker.items()} == {
+        "TT": ("TT", "bn"),
+        "TE": ("TE", "bn"),
+        "ET": ("ET", "bn"),
+        "Origin": ("TT", "none"),
+    }
 
     sac, envs, _ = cells("sac-hopper")
     assert envs == {"Hopper-v4"} and set(sac) == {"MA-BN", "LN", "Origin"}
@@ -629,7 +656,10 @@ def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic(
     args = ddpg.Args(env_id="LQR-v0", actor_norm="none", critic_norm="bn", critic_hidden=(16,), actor_hidden=(8,), batch_size=32)
     env = ddpg.make_env("LQR-v0", 0)
     torch.manual_seed(0)
-    actor, qf = ddpg.Actor(env, args.actor_hidden, ddpg.norm_config(args, "none")), ddpg.Critic(env, args.critic_hidden, ddpg.norm_config(args, "bn"))
+    actor, qf = (
+        ddpg.Actor(env, args.actor_hidden, ddpg.norm_config(args, "none")),
+        ddpg.Critic(env, args.critic_hidden, ddpg.norm_config(args, "bn")),
+    )
     with torch.no_grad():
         for name, b in qf.named_buffers():
             if "running" in name:
