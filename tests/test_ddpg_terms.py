@@ -312,6 +312,104 @@ def test_tt_moves_the_online_actor_statistics_and_et_warns_that_nothing_does(spi
             assert torch.equal(v, torch.zeros_like(v) if "mean" in k else torch.ones_like(v)), k
 
 
+# ---- acting and the optimizers, on Pendulum with its torque rescaled to [-1, 3] (scale 2, bias 1) ----
+SENT: list[np.ndarray] = []  # every action the shifted Pendulum received, in its [-1, 3] units
+
+
+class SentActions(gym.ActionWrapper):
+    def action(self, action):
+        SENT.append(np.array(action))
+        return action
+
+
+def make_shifted_pendulum(**kwargs) -> gym.Env:
+    from gymnasium.envs.classic_control import PendulumEnv
+
+    low, high = np.array([-1.0], np.float32), np.array([3.0], np.float32)
+    return SentActions(gym.wrappers.RescaleAction(PendulumEnv(**kwargs), low, high))
+
+
+@pytest.fixture(scope="module")
+def noisy_run(tmp_path_factory):
+    """A tiny run on the shifted Pendulum with a wide exploration noise (std 2 on a range of 4: many noisy actions
+    fall outside the bounds) and a learning rate apart from the default. Records each acting pass of the actor (its
+    output and torch's RNG state right after it, from which the script draws the noise), every stored action, and
+    the optimizers the update functions get."""
+    if "DdpgTermsShiftedPendulum-v0" not in gym.registry:
+        gym.register("DdpgTermsShiftedPendulum-v0", entry_point=make_shifted_pendulum, max_episode_steps=40)
+    acted, stored, optimizers = [], [], {}
+
+    class RecordingActor(ddpg.Actor):
+        def forward(self, obs):
+            out = super().forward(obs)
+            if len(obs) == 1:  # acting (or evaluating, after the last step), not an update
+                acted.append((out.detach().clone(), torch.get_rng_state()))
+            return out
+
+    class RecordingBuffer(ddpg.ReplayBuffer):
+        def add(self, obs, action, reward, next_obs, terminated):
+            stored.append(np.array(action))
+            super().add(obs, action, reward, next_obs, terminated)
+
+    real_critic, real_actor = ddpg.update_critic, ddpg.update_actor
+
+    def update_critic(data, actor_target, qf, qf_target, q_optimizer, *a):
+        optimizers["qf"] = (qf, q_optimizer)
+        return real_critic(data, actor_target, qf, qf_target, q_optimizer, *a)
+
+    def update_actor(data, mix, actor, qf, actor_optimizer, *a):
+        optimizers["actor"] = (actor, actor_optimizer)
+        return real_actor(data, mix, actor, qf, actor_optimizer, *a)
+
+    mp = pytest.MonkeyPatch()
+    for name, value in (("Actor", RecordingActor), ("ReplayBuffer", RecordingBuffer)):
+        mp.setattr(ddpg, name, value)
+    mp.setattr(ddpg, "update_critic", update_critic)
+    mp.setattr(ddpg, "update_actor", update_actor)
+    mp.chdir(tmp_path_factory.mktemp("noisy"))
+    SENT.clear()
+    args = ddpg.Args(env_id="DdpgTermsShiftedPendulum-v0", actor_hidden=(8, 8), critic_hidden=(8, 8), batch_size=B, total_timesteps=50)
+    args.learning_starts, args.exploration_noise, args.learning_rate, args.eval_freq, args.eval_episodes = 10, 1.0, 7e-4, 1000, 1
+    summary = ddpg.main(args)
+    mp.undo()
+    return summary, acted, stored, list(SENT[:50]), optimizers  # SENT[50:]: the evaluation's actions
+
+
+def test_loop_acts_with_gaussian_noise_in_action_scale_units_clipped_to_the_bounds(noisy_run):
+    # bugs caught: the exploration noise added without the clip to [low, high] (out-of-bound actions reach the env
+    # and the buffer); clipped to [-scale, scale] (here [-2, 2]) or [-1, 1] instead of the env's bounds; the noise not
+    # scaled by the action scale (std 1 instead of 2); no noise at all; a warm-up action not from the action space
+    summary, acted, stored, sent, _ = noisy_run
+    assert summary["status"] == "completed" and len(stored) == len(sent) == 50
+    for action in stored[:10]:  # warm-up: uniform in the bounds
+        assert -1.0 <= action[0] <= 3.0
+    expected = []
+    for out, rng in acted[:40]:  # steps 10..49 act with the actor; the rest is the final evaluation
+        mu = out[0]
+        with torch.random.fork_rng():
+            torch.set_rng_state(rng)
+            noise = torch.randn(mu.shape)
+        expected.append(torch.clamp(mu + (3.0 - -1.0) / 2 * 1.0 * noise, -1.0, 3.0).numpy())  # std: scale * --exploration-noise
+    expected = np.array(expected)
+    np.testing.assert_allclose(np.array(stored[10:]), expected, rtol=1e-6)  # stored as taken ...
+    np.testing.assert_allclose(np.array(sent[10:]), expected, rtol=1e-6)  # ... and sent to the env
+    # the run exercises both clips, and leaves actions inside too; a clip to [-2, 2] or [-1, 1] would move those at 3
+    assert (expected == 3.0).any() and (expected == -1.0).any() and ((expected > -1.0) & (expected < 3.0)).any()
+
+
+def test_both_optimizers_take_learning_rate_and_their_own_networks_parameters(noisy_run):
+    # bugs caught: an optimizer built with a hard-coded 3e-4 (the default) instead of --learning-rate; the actor's
+    # optimizer given the critic's parameters (or the reverse); the SGD branch of make_optimizer ignoring its lr
+    _, _, _, _, optimizers = noisy_run
+    for name in ("qf", "actor"):
+        net, optimizer = optimizers[name]
+        (group,) = optimizer.param_groups
+        assert isinstance(optimizer, torch.optim.Adam) and group["lr"] == 7e-4, name
+        assert [id(p) for p in group["params"]] == [id(p) for p in net.parameters()], name
+    sgd = ddpg.make_optimizer([torch.zeros(1, requires_grad=True)], ddpg.Args(optimizer="sgd"), 0.05)
+    assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05
+
+
 class EndsEnv(gym.Env):
     """obs = (t, episode): even episodes terminate at t = 4, odd ones run into the TimeLimit (6 steps)."""
 
