@@ -209,6 +209,41 @@ def test_loop_runs_cleanrls_schedule_and_moves_the_target_by_tau(tmp_path, monke
     assert events == want
 
 
+def test_main_tunes_alpha_toward_minus_the_action_dim_and_each_optimizer_takes_its_flags_rate(tmp_path, monkeypatch):
+    # bugs caught: the target entropy +|A| instead of -|A| (the temperature tuned toward the opposite entropy), or -1
+    # whatever |A|; the critics' optimizer on --policy-lr or the actor's on --q-lr; the temperature's Adam on
+    # --policy-lr instead of CleanRL's --q-lr; an optimizer given another network's parameters (or not log alpha)
+    monkeypatch.chdir(tmp_path)
+    seen = {}
+    real_critic, real_actor = sac.update_critic, sac.update_actor
+
+    def update_critic(data, actor, qf, qf_target, alpha, q_optimizer, *a):
+        seen["critic"] = (qf, q_optimizer)
+        return real_critic(data, actor, qf, qf_target, alpha, q_optimizer, *a)
+
+    def update_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a):
+        seen["actor"] = (actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy)
+        return real_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a)
+
+    monkeypatch.setattr(sac, "update_critic", update_critic)
+    monkeypatch.setattr(sac, "update_actor", update_actor)
+    args = tiny_args(env_id="SacTermsHopper-v0", total_timesteps=12, learning_starts=10, batch_size=8, eval_freq=1000, eval_episodes=1)
+    assert sac.main(dataclasses.replace(args, policy_lr=2e-4, q_lr=5e-4))["status"] == "completed"  # both apart from 3e-4, 1e-3
+    qf, q_optimizer = seen["critic"]
+    actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy = seen["actor"]
+    assert target_entropy == -3.0  # -|A|: Hopper has 3 torques
+    for optimizer, params, lr in (
+        (q_optimizer, qf.parameters(), 5e-4),
+        (actor_optimizer, actor.parameters(), 2e-4),
+        (alpha_optimizer, [log_alpha], 5e-4),
+    ):
+        (group,) = optimizer.param_groups
+        assert isinstance(optimizer, torch.optim.Adam) and group["lr"] == lr
+        assert [id(p) for p in group["params"]] == [id(p) for p in params]
+    sgd = sac.make_optimizer([torch.zeros(1, requires_grad=True)], tiny_args(optimizer="sgd"), 0.05)
+    assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05
+
+
 class Recorder(gym.Wrapper):
     """Logs every reset and step; optionally sends this process SIGTERM at its n-th step."""
 
