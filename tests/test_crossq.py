@@ -475,6 +475,44 @@ def test_training_loop_storage_scaling_acting_and_policy_delay(tmp_path, monkeyp
     assert calls == ["critic", "critic", "critic", "actor"] * 20
 
 
+def test_main_tunes_alpha_toward_minus_the_action_dim_at_the_actors_rate(tmp_path, monkeypatch):
+    # bugs caught: the temperature's Adam built with --q-lr instead of CrossQ's --policy-lr (the two are equal at the
+    # defaults, so they are set apart here); the target entropy +|A| instead of -|A|, or -1 whatever |A|; the critics'
+    # optimizer on --policy-lr or the actor's on --q-lr; an optimizer given another network's parameters
+    seen = {}
+    real_critic, real_actor = cq.update_critic, cq.update_actor
+
+    def update_critic(data, actor, qf, alpha, q_optimizer, *a):
+        seen["critic"] = (qf, q_optimizer)
+        return real_critic(data, actor, qf, alpha, q_optimizer, *a)
+
+    def update_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a):
+        seen["actor"] = (actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy)
+        return real_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a)
+
+    monkeypatch.setattr(cq, "update_critic", update_critic)
+    monkeypatch.setattr(cq, "update_actor", update_actor)
+    if "CrossQTestHopper-v0" not in gym.registry:
+        gym.register("CrossQTestHopper-v0", entry_point=make_test_hopper)
+    monkeypatch.chdir(tmp_path)
+    args = cq.Args(env_id="CrossQTestHopper-v0", total_timesteps=13, learning_starts=10, batch_size=8, actor_hidden=(8, 8), critic_width=8)
+    args.policy_lr, args.q_lr, args.eval_freq, args.eval_episodes, args.checkpoint_freq = 2e-4, 5e-4, 1000, 1, 0
+    assert cq.main(args)["status"] == "completed"
+    qf, q_optimizer = seen["critic"]
+    actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy = seen["actor"]
+    assert target_entropy == -3.0  # -|A|: Hopper has 3 torques
+    for optimizer, params, lr in (
+        (q_optimizer, qf.parameters(), 5e-4),
+        (actor_optimizer, actor.parameters(), 2e-4),
+        (alpha_optimizer, [log_alpha], 2e-4),  # CrossQ (and SB3): the entropy coefficient learns at the actor's rate
+    ):
+        (group,) = optimizer.param_groups
+        assert isinstance(optimizer, torch.optim.Adam) and group["lr"] == lr
+        assert [id(p) for p in group["params"]] == [id(p) for p in params]
+    sgd = cq.make_optimizer([torch.zeros(1, requires_grad=True)], cq.Args(optimizer="sgd"), 0.05)
+    assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05
+
+
 # ---- BatchRenorm against its formulas ----
 
 
