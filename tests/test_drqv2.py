@@ -273,6 +273,62 @@ def test_random_shift_is_a_per_sample_integer_shift(drq):
     assert len(set(shifts)) > 10  # drawn per sample
 
 
+def shift_by_hand(obs: torch.Tensor, crops: torch.Tensor, pad: int = 4) -> torch.Tensor:
+    """DrQ-v2's shift written out: replicate-pad each image by `pad`, then crop it back at (row, col) = crops[:, i]."""
+    padded = torch.nn.functional.pad(obs.float(), (pad, pad, pad, pad), mode="replicate")
+    h, w = obs.shape[-2:]
+    return torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(crops[:, :, 0].T.tolist())])
+
+
+def draw_crops(n: int) -> torch.Tensor:
+    """The crop offsets random_shift draws for n images: per image an integer in [0, 2 * pad] along each axis."""
+    return torch.randint(0, 9, (2, n, 1))
+
+
+def test_encode_shifts_s_t_and_s_t1_each_by_its_own_random_crop(drq):
+    # bugs caught: s_{t+1} encoded without its random shift while s_t keeps one (DrQ-v2 augments both,
+    # independently); s_t not shifted; both encoded with one crop; s_{t+1} with gradient, or s_t without
+    args = tiny_args(drq, encoder_norm="bn")  # T-mode batch statistics in the encoder as well
+    nets, _ = tiny_setup(drq, args)
+    data = tiny_batch(drq)
+    encoder = copy.deepcopy(nets.encoder).train()
+    torch.manual_seed(21)
+    h, next_h = drq.encode(nets.encoder, data)
+    torch.manual_seed(21)
+    crops, next_crops = draw_crops(8), draw_crops(8)  # s_t's first, then s_{t+1}'s
+    shifted, next_shifted = shift_by_hand(data.obs, crops), shift_by_hand(data.next_obs, next_crops)
+    assert (crops != 4).any(0).all() and (next_crops != 4).any(0).all()  # every image moved ...
+    assert (crops != next_crops).any(0).all()  # ... by a crop of its own in s_t and in s_{t+1}
+    with torch.no_grad():
+        torch.testing.assert_close(h, encoder(shifted))
+        torch.testing.assert_close(next_h, encoder(next_shifted))
+    assert h.requires_grad and not next_h.requires_grad  # the critic loss trains the encoder through s_t only
+
+
+def test_critic_i_mixed_rows_are_shifted_frames_encoded_in_e(drq):
+    # bugs caught: the buffer_x rows' frames fed to the encoder unshifted (every frame the critic trains on is
+    # shifted); their features taken with the encoder in T (moving its statistics) or from s_{t+1}
+    args = tiny_args(drq, critic_modes="TTT", critic_i_mix_ratio=2, stddev_clip=0.3, encoder_norm="bn")
+    nets, optimizers = tiny_setup(drq, args)
+    perturb(nets.encoder, 0.05)  # running statistics away from (0, 1): E differs from T
+    h, _, data = repr_batch(drq, nets)
+    mix = tiny_batch(drq, 4)
+    actor, critic, encoder = (copy.deepcopy(n) for n in (nets.actor, nets.critic, nets.encoder))
+    heads_inputs = []
+    nets.critic.heads.register_forward_pre_hook(lambda mod, inp: heads_inputs.append(inp[0]))
+    torch.manual_seed(12)
+    drq.update_actor(h.detach(), data, mix, nets, 2.0, optimizers["actor"], args)
+    with torch.no_grad():
+        actor.train()
+        clipped_noise_action(actor(h), 2.0, 0.3, seed=12)  # Actor-I's noise: the draw before the mixed rows' crops
+        crops = draw_crops(4)
+        assert (crops != 4).any(0).all()
+        want = torch.cat([critic.trunk(encoder.eval()(shift_by_hand(mix.obs, crops))), mix.actions], 1)
+    (heads_input,) = heads_inputs
+    torch.testing.assert_close(heads_input[8:], want)
+    assert all(torch.equal(a, b) for a, b in zip(nets.encoder.buffers(), encoder.buffers(), strict=True))
+
+
 def test_schedules(drq):
     assert drq.schedule("0.2", 10**6) == 0.2
     assert drq.schedule("linear(1.0,0.1,500000)", 0) == 1.0
@@ -793,6 +849,63 @@ def test_acting_in_the_loop_moves_no_running_statistic(drq, loop, monkeypatch):
     assert drq.main(loop(total_timesteps=24, encoder_norm="bn"))["status"] == "completed"
     assert len(passes) > 40  # acting after the seed frames (and the evaluation): encoder and actor layers, batch of one
     assert passes == [(False, False)] * len(passes)
+
+
+def test_loop_acts_on_the_unshifted_frame_with_unclipped_noise_of_the_schedules_std(drq, loop, monkeypatch):
+    # bugs caught: acting without exploration noise, with the Actor-I/II clip (--stddev-clip) on its noise (DrQ-v2
+    # acts with clip=None), with another std than the schedule's, without the clamp into (-1, 1), or on a randomly
+    # shifted frame (only updates and the Q bias shift)
+    acted, seen = [], []
+    real_make_nets = drq.make_nets
+
+    def make_nets(*args):
+        nets = real_make_nets(*args)
+        # acting (and, after the last step, evaluating) runs the networks on one frame; the noise follows the actor
+        nets.encoder.register_forward_pre_hook(lambda mod, inp: seen.append(inp[0].clone()) if len(inp[0]) == 1 else None)
+        nets.actor.register_forward_hook(
+            lambda mod, inp, out: acted.append((out.clone(), torch.get_rng_state())) if len(out) == 1 else None
+        )
+        return nets
+
+    monkeypatch.setattr(drq, "make_nets", make_nets)
+    assert drq.main(loop(stddev_schedule="0.8", stddev_clip=0.3))["status"] == "completed"
+    train = LoopEnv.made[0]
+    assert len(train.actions) == 20  # 40 frames, action repeat 2; agent steps 0-3 are the seed steps (8 frames)
+    expected, noises = [], []
+    for out, rng in acted[:16]:
+        with torch.random.fork_rng():
+            torch.set_rng_state(rng)
+            noise = 0.8 * torch.randn_like(out)
+        noises.append(noise)
+        expected.append((out + noise).clamp(-1 + 1e-6, 1 - 1e-6)[0].numpy())
+    np.testing.assert_allclose(np.array(train.actions[4:]), np.array(expected), rtol=1e-6)
+    for frame, obs in zip(seen[:16], train.seen[4:], strict=True):
+        assert torch.equal(frame, torch.from_numpy(obs)[None])
+    noises, expected = torch.cat(noises), np.array(expected)
+    assert (noises.abs() > 0.3).any() and (np.abs(expected) > 1 - 1e-5).any()  # a clip would move some; the clamp does
+
+
+def test_main_steps_encoder_and_critic_at_q_lr_and_the_actor_at_policy_lr(drq, loop, monkeypatch):
+    # bugs caught: the encoder's optimizer on --policy-lr (the critic loss trains it, at the critic's rate), the
+    # critic's on --policy-lr or the actor's on --q-lr (equal at the defaults, so set apart here); an optimizer given
+    # another network's parameters; make_optimizer's SGD ignoring its lr
+    seen = {}
+    real_update = drq.update
+
+    def update(data, mix, nets, std, optimizers, *rest):
+        seen.update(nets=nets, optimizers=optimizers)
+        return real_update(data, mix, nets, std, optimizers, *rest)
+
+    monkeypatch.setattr(drq, "update", update)
+    assert drq.main(loop(total_timesteps=12, policy_lr=2e-4, q_lr=5e-4))["status"] == "completed"
+    nets, optimizers = seen["nets"], seen["optimizers"]
+    assert sorted(optimizers) == ["actor", "critic", "encoder"]
+    for name, lr in (("encoder", 5e-4), ("critic", 5e-4), ("actor", 2e-4)):
+        (group,) = optimizers[name].param_groups
+        assert isinstance(optimizers[name], torch.optim.Adam) and group["lr"] == lr, name
+        assert [id(p) for p in group["params"]] == [id(p) for p in getattr(nets, name).parameters()], name
+    sgd = drq.make_optimizer([torch.zeros(1, requires_grad=True)], tiny_args(drq, optimizer="sgd"), 0.05)
+    assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05
 
 
 def test_sigterm_during_evaluation_stops_at_the_episode_boundary_and_the_resumed_run_evaluates_first(drq, loop):
