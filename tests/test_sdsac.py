@@ -723,7 +723,9 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
 def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeypatch):
     # bugs caught: the target encoder never updated (only qf_target); online and target swapped in a call; tau not
     # passed through; --target-norm-stats not passed through; a target update before the critic and actor updates;
-    # an optimizer on another flag's learning rate (alpha's Adam on --q-lr)
+    # an optimizer on another flag's learning rate (alpha's Adam on --q-lr); the critic's optimizer without the
+    # encoder's parameters (the critic loss trains the encoder); the target entropy not --target-entropy-ratio * log|A|
+    # (a hard-coded 0.5 or the authors' 0.98, -log|A| as in continuous SAC, or log|A| without the ratio)
     monkeypatch.chdir(tmp_path)
     events, nets = [], {}
     real = {name: getattr(sd, name) for name in ("update_critic", "update_actor", "update_target")}
@@ -731,13 +733,15 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
     def update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, *a):
         nets.update({id(encoder): "encoder", id(encoder_target): "encoder_target", id(qf): "qf", id(qf_target): "qf_target"})
         assert q_optimizer.param_groups[0]["lr"] == 2e-4
+        assert [id(p) for p in q_optimizer.param_groups[0]["params"]] == [id(p) for p in [*encoder.parameters(), *qf.parameters()]]
         events.append("critic")
         return real["update_critic"](data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, *a)
 
-    def update_actor(data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, *a):
+    def update_actor(data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a):
         assert actor_optimizer.param_groups[0]["lr"] == 1e-4 and alpha_optimizer.param_groups[0]["lr"] == 3e-3
+        assert target_entropy == pytest.approx(0.7 * math.log(4))  # Breakout's 4 actions (NOOP, FIRE, RIGHT, LEFT)
         events.append("actor")
-        return real["update_actor"](data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, *a)
+        return real["update_actor"](data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a)
 
     def update_target(online, target, tau, norm_stats):
         old_params, old_stats = [p.clone() for p in target.parameters()], [b.clone() for b in sd.norm_buffers(target)]
@@ -750,7 +754,7 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
 
     for name, spy in (("update_critic", update_critic), ("update_actor", update_actor), ("update_target", update_target)):
         monkeypatch.setattr(sd, name, spy)
-    lrs = dict(q_lr=2e-4, policy_lr=1e-4, alpha_lr=3e-3, autotune=True)
+    lrs = dict(q_lr=2e-4, policy_lr=1e-4, alpha_lr=3e-3, autotune=True, target_entropy_ratio=0.7)
     sd.main(tiny_args(**LOOP_ARGS | lrs | dict(tau=0.25, target_norm_stats="soft", total_timesteps=40)))
     assert events == ["critic", "actor", "encoder->encoder_target", "qf->qf_target"] * 5  # steps 30, 32, ..., 38
 
