@@ -655,9 +655,10 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
     # bugs caught: terminated or truncated stored as the terminal flag (a truncated step would not bootstrap); the
     # reset observation stored as an ended step's next frame; the next episode not started in the buffer after a
     # reset; acting without set_mode(actor, "E") (the actor is left in Actor-I's T: a batch of one) or in a mode
-    # that moves running statistics
+    # that moves running statistics; acting by the policy's argmax instead of a sample of it (SD-SAC explores by
+    # sampling); the entropy stored for the entropy penalty (H_old) not that of the policy that acted
     monkeypatch.chdir(tmp_path)
-    log, stored, acted, buffers = [], [], [], []
+    log, stored, acted, buffers, logits, taken = [], [], [], [], [], []
     record_envs(monkeypatch, log)
 
     class RecordingBuffer(sd.ReplayBuffer):
@@ -671,6 +672,7 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
 
         def add(self, action, reward, terminated, ended, entropy, next_frame):
             stored.append(("add", self.written - 1, terminated, ended, next_frame.copy()))
+            taken.append((action, float(entropy)))
             super().add(action, reward, terminated, ended, entropy, next_frame)
 
     class RecordingActor(sd.Actor):
@@ -680,6 +682,7 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
             before = [b.clone() for b in self.buffers()]
             out = super().forward(features)
             acted.append(not self.training and same(before, list(self.buffers())))
+            logits.append((out.detach().clone(), torch.get_rng_state()))  # the action is drawn right after
             return out
 
     monkeypatch.setattr(sd, "ReplayBuffer", RecordingBuffer)
@@ -718,6 +721,17 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
         np.testing.assert_array_equal(batch.next_obs[k].numpy(), next_obs)
         assert batch.discounts[k].item() == pytest.approx(GAMMA * (1 - terminated))
     assert len(acted) >= 30 and all(acted), acted  # acting after the warm-up, and the evaluation
+    # steps 30..59 act with the actor: a sample of pi(.|s_t), stored with pi's entropy (the warm-up's: log|A|)
+    assert all(entropy == pytest.approx(math.log(4)) for _, entropy in taken[:30])
+    samples = []
+    for (out, rng), (action, entropy) in zip(logits[:30], taken[30:], strict=True):
+        with torch.random.fork_rng():
+            torch.set_rng_state(rng)
+            samples.append(int(torch.distributions.Categorical(logits=out[0]).sample()))
+        p = torch.softmax(out[0].double(), -1)
+        assert entropy == pytest.approx(-(p * p.log()).sum().item(), rel=1e-5)
+        assert samples[-1] == action
+    assert any(a != int(out[0].argmax()) for a, (out, _) in zip(samples, logits, strict=False))  # not the argmax
 
 
 def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeypatch):
@@ -725,7 +739,8 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
     # passed through; --target-norm-stats not passed through; a target update before the critic and actor updates;
     # an optimizer on another flag's learning rate (alpha's Adam on --q-lr); the critic's optimizer without the
     # encoder's parameters (the critic loss trains the encoder); the target entropy not --target-entropy-ratio * log|A|
-    # (a hard-coded 0.5 or the authors' 0.98, -log|A| as in continuous SAC, or log|A| without the ratio)
+    # (a hard-coded 0.5 or the authors' 0.98, -log|A| as in continuous SAC, or log|A| without the ratio); make_optimizer's
+    # SGD ignoring its lr
     monkeypatch.chdir(tmp_path)
     events, nets = [], {}
     real = {name: getattr(sd, name) for name in ("update_critic", "update_actor", "update_target")}
@@ -757,6 +772,8 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
     lrs = dict(q_lr=2e-4, policy_lr=1e-4, alpha_lr=3e-3, autotune=True, target_entropy_ratio=0.7)
     sd.main(tiny_args(**LOOP_ARGS | lrs | dict(tau=0.25, target_norm_stats="soft", total_timesteps=40)))
     assert events == ["critic", "actor", "encoder->encoder_target", "qf->qf_target"] * 5  # steps 30, 32, ..., 38
+    sgd = sd.make_optimizer([torch.zeros(1, requires_grad=True)], tiny_args(optimizer="sgd"), 0.05)
+    assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05  # --optimizer sgd keeps the flag's rate
 
 
 def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates_first(tmp_path, monkeypatch):
