@@ -367,11 +367,14 @@ def noisy_run(tmp_path_factory):
     mp.setattr(ddpg, "update_critic", update_critic)
     mp.setattr(ddpg, "update_actor", update_actor)
     mp.chdir(tmp_path_factory.mktemp("noisy"))
+    threads = torch.get_num_threads()  # a module fixture runs before conftest's one-thread fixture
+    torch.set_num_threads(1)
     SENT.clear()
     args = ddpg.Args(env_id="DdpgTermsShiftedPendulum-v0", actor_hidden=(8, 8), critic_hidden=(8, 8), batch_size=B, total_timesteps=50)
     args.learning_starts, args.exploration_noise, args.learning_rate, args.eval_freq, args.eval_episodes = 10, 1.0, 7e-4, 1000, 1
     summary = ddpg.main(args)
     mp.undo()
+    torch.set_num_threads(threads)
     return summary, acted, stored, list(SENT[:50]), optimizers  # SENT[50:]: the evaluation's actions
 
 
