@@ -3,6 +3,7 @@
     python benchmark/plot.py results/lqr                  # -> results/lqr/plots/
     python benchmark/plot.py results --last 10 --out figs  # every study under results/
     python benchmark/plot.py results/lqr-modes --configs critic-TTT critic-EEE --lqr-steps 2000 20000 --out figs
+    python benchmark/plot.py results/lqr-modes --groups Origin,critic-EEE critic-ETT,critic-TTT  # two rows of curves
 
 Reads every run directory below the folder (a `config.json`, with `summary.json` and TensorBoard events
 next to it), and groups runs by (study, script, env, configuration): the study and configuration come
@@ -14,9 +15,12 @@ run's --exp-name. For each study and script it writes:
                                    (the paper's appendix C)
   <study>__<script>__sweep.png     a sweep study (batch-size, buffer-size, lr-adam, lr-sgd): the converged
                                    return against the swept value, mean +- std over seeds, one line per series
-  <study>__lqr.png                 LQR-v0: Q* error and gain error curves, and the Q landscapes in T and E
-                                   mode next to Q* (white dashed: optimal action, red: the actor, black
-                                   dotted: the landscape's greedy action), appendix F's figures
+  <study>__lqr.png                 LQR-v0: Q* error, gain error and eval cost (-return) curves on log axes,
+                                   mean and the band from the lowest seed to the highest, a row per
+                                   --groups group of configurations (default 4 a row)
+  <study>__lqr_landscapes.png      LQR-v0: the Q landscapes in T and E mode next to Q* (white dashed:
+                                   optimal action, red: the actor, black dotted: the landscape's greedy
+                                   action), appendix F's figures
   <study>__maze.png                Maze-v0: the maze, eval return and coverage of the training episodes
 and two tables. `table.md`: the converged return of each configuration (per run the mean of its last
 --last evaluations, then mean +- std over seeds), best mean of each row in bold, like the paper's
@@ -31,11 +35,14 @@ CONFIG, summary.md ends with a two-sided permutation test of each configuration 
 env and metric (the converged return and each diagnostic): the p-value is the fraction of the ways to
 split the pooled runs into two groups of the same sizes whose means differ at least as much as the
 observed ones (every split up to 20,000 of them, else 20,000 random ones). With n runs a side, the
-smallest p it can give is 2 / C(2n, n): 0.1 for 3 seeds, 0.008 for 5.
+smallest p it can give is 2 / C(2n, n): 0.1 for 3 seeds, 0.008 for 5. --compare FOLDER ... adds the runs of
+other folders to the root's study (figures, tables and tests), e.g. a check's runs beside the cells it changes:
+    python benchmark/plot.py results/lqr-smoothing --compare results/lqr-modes --configs critic-ETT critic-ETT+smooth
 """
 
 import argparse
 import ast
+import dataclasses
 import itertools
 import json
 import math
@@ -46,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -129,9 +137,8 @@ def by(runs: list[RunData], *keys: str) -> dict[tuple, list[RunData]]:
     return dict(groups)
 
 
-def mean_std_curve(runs: list[RunData], tag: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Mean and std over the runs at every logged step; a run that stopped early (diverged) counts
-    where it has values."""
+def seed_table(runs: list[RunData], tag: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """The runs' values of `tag` at every step any of them logged: (steps, runs x steps), NaN where a run has none."""
     curves = [run.scalars[tag] for run in runs if tag in run.scalars]
     if not curves:
         return None
@@ -139,7 +146,17 @@ def mean_std_curve(runs: list[RunData], tag: str) -> tuple[np.ndarray, np.ndarra
     table = np.full((len(curves), len(steps)), np.nan)
     for i, (s, v) in enumerate(curves):
         table[i, np.searchsorted(steps, s)] = v
-    return steps, np.nanmean(table, 0), np.nanstd(table, 0)
+    return steps, table
+
+
+def mean_std_curve(runs: list[RunData], tag: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Mean and std over the runs at every logged step; a run that stopped early (diverged) counts
+    where it has values."""
+    table = seed_table(runs, tag)
+    if table is None:
+        return None
+    steps, values = table
+    return steps, np.nanmean(values, 0), np.nanstd(values, 0)
 
 
 def legend_label(config: str, runs: list[RunData], per_point: bool = False) -> str:
@@ -246,46 +263,101 @@ def sweep_figures(runs: list[RunData], out: Path, last: int) -> list[Path]:
     return written
 
 
-def lqr_figures(runs: list[RunData], out: Path, snapshots: list[int] | None) -> list[Path]:
+LQR_CURVES = (
+    ("diagnostics/q_star_error", "Q* error ||Q - Q*|| / ||Q*||", 1.0),
+    ("diagnostics/policy_gain_error", "gain error |k - k*| / |k*|", 1.0),
+    (EVAL, "eval cost = -(eval return)", -1.0),
+)
+"""the LQR curve panels: tag, title, sign (the return is negative, so its panel shows the cost on the log axis)"""
+LQR_ROW = 4
+"""configurations per row of the LQR curve figure when --groups does not set the rows"""
+
+
+def plot_log_curves(ax, groups: dict[str, list[RunData]], tag: str, sign: float, colors: dict[str, str]) -> None:
+    """Mean over the runs, and the band from the lowest seed to the highest: on a log axis mean - std is often
+    below zero, so a std band would fall off the axis (lqr_all_configs.png's first version)."""
+    for config, runs in groups.items():
+        table = seed_table(runs, tag)
+        if table is None:
+            continue
+        steps, values = table[0], sign * table[1]
+        ax.plot(steps, np.nanmean(values, 0), color=colors[config], label=legend_label(config, runs))
+        ax.fill_between(steps, np.nanmin(values, 0), np.nanmax(values, 0), color=colors[config], alpha=0.15, lw=0)
+        for run in runs:
+            if run.diverged and tag in run.scalars:
+                s, v = run.scalars[tag]
+                ax.plot(s[-1], sign * v[-1], "x", color=colors[config], markersize=9, mew=2)
+    ax.set_yscale("log", nonpositive="mask")
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(5))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+
+
+def lqr_rows(configs: list[str], groups: list[list[str]] | None) -> list[list[str]]:
+    """The configurations of each row of the LQR curve figure: --groups, else the configurations in order, LQR_ROW a row."""
+    if groups:
+        return [[c for c in group if c in configs] for group in groups if any(c in configs for c in group)]
+    return [configs[i : i + LQR_ROW] for i in range(0, len(configs), LQR_ROW)]
+
+
+def lqr_figures(runs: list[RunData], out: Path, snapshots: list[int] | None, groups: list[list[str]] | None = None) -> list[Path]:
+    """<study>__lqr.png: the curves, a row per group of configurations, each configuration in one color in every row,
+    the legend beside its row; <study>__lqr_landscapes.png: a configuration's first seed's landscapes, a row per
+    (configuration, snapshot), each map with a labelled colorbar."""
     written = []
     for (study,), group in by([r for r in runs if r.env_id == "LQR-v0"], "study").items():
         configs = {c: sorted(r, key=lambda run: run.seed) for (c,), r in by(group, "config").items()}
-        # one landscape row per (configuration, snapshot), from the configuration's first seed
-        rows = []
-        for config, config_runs in configs.items():
-            files = {int(p.stem.rsplit("_", 1)[1]): p for p in config_runs[0].path.glob("lqr_landscape_*.npz")}
-            if not files:
-                continue
-            picked = [s for s in snapshots if s in files] if snapshots else sorted({min(files), max(files)})
-            rows += [(f"{config} seed {config_runs[0].seed}", s, np.load(files[s])) for s in picked]
-        fig, axes = plt.subplots(1 + len(rows), 4, figsize=(16, 3.3 * (1 + len(rows))), squeeze=False)
-        for col, (tag, name) in enumerate(
-            (("diagnostics/q_star_error", "||Q - Q*|| / ||Q*||"), ("diagnostics/policy_gain_error", "|k - k*| / |k*|"))
-        ):
-            plot_curves(axes[0, col], configs, tag)
-            axes[0, col].set(xlabel="step", ylabel=name, title=name, yscale="log")
-            axes[0, col].legend(fontsize=7)
-        plot_curves(axes[0, 2], configs, EVAL)
-        axes[0, 2].set(xlabel="step", ylabel="eval return", title="eval return")
-        axes[0, 3].axis("off")
-        for i, (label, step, z) in enumerate(rows, start=1):
-            extent = (z["s"].min(), z["s"].max(), z["a"].min(), z["a"].max())
-            # each landscape on its own color scale (a critic can be offset from Q* by far more than
-            # Q*'s range); the dotted line is its greedy action argmax_a Q(s, a), what the actor climbs to
-            for col, (key, name) in enumerate((("q_train", "critic, T mode"), ("q_eval", "critic, E mode"), ("q_star", "Q*"))):
-                im = axes[i, col].imshow(z[key].T, origin="lower", extent=extent, aspect="auto", cmap="viridis")
-                fig.colorbar(im, ax=axes[i, col])
-                axes[i, col].plot(z["policy_s"], z["optimal_a"], "w--", lw=1)
-                axes[i, col].plot(z["policy_s"], z["a"][0, z[key].argmax(1)], "k:", lw=1.5)
-                axes[i, col].plot(z["policy_s"], z["policy_a"], "r-", lw=1)
-                axes[i, col].set(title=f"{label}, step {step}: {name}", xlabel="s", ylabel="a")
-            axes[i, 3].plot(z["policy_s"], z["optimal_a"], "k--", label="optimal -K s")
-            axes[i, 3].plot(z["policy_s"], z["policy_a"], "r-", label="actor (E mode)")
-            axes[i, 3].set(title=f"{label}, step {step}: policy", xlabel="s", ylabel="a")
-            axes[i, 3].legend(fontsize=7)
+        rows = lqr_rows(list(configs), groups)
+        shown = list(dict.fromkeys(c for row in rows for c in row))
+        colors = {c: f"C{i}" for i, c in enumerate(shown)}
+        fig, axes = plt.subplots(
+            len(rows), len(LQR_CURVES) + 1, figsize=(15, 3.3 * len(rows) + 0.4), squeeze=False, width_ratios=(1, 1, 1, 0.6)
+        )
+        for i, row in enumerate(rows):
+            for col, (tag, name, sign) in enumerate(LQR_CURVES):
+                plot_log_curves(axes[i, col], {c: configs[c] for c in row}, tag, sign, colors)
+                axes[i, col].set(xlabel="step", title=name)
+            # the legend in a panel of its own, so it covers no curve
+            axes[i, -1].legend(*axes[i, 0].get_legend_handles_labels(), loc="center left", fontsize=9, frameon=False)
+            axes[i, -1].axis("off")
+        fig.suptitle(f"{study}: mean over seeds, band from the lowest seed to the highest", fontsize=11)
         fig.tight_layout()
         written.append(save(fig, out / f"{study}__lqr.png"))
+        landscapes = []
+        for config in shown:
+            first = configs[config][0]
+            files = {int(p.stem.rsplit("_", 1)[1]): p for p in first.path.glob("lqr_landscape_*.npz")}
+            picked = [s for s in snapshots if s in files] if snapshots else sorted({min(files), max(files)}) if files else []
+            landscapes += [(f"{config}, seed {first.seed}, step {s}", np.load(files[s])) for s in picked]
+        if landscapes:
+            written.append(save(landscape_figure(landscapes), out / f"{study}__lqr_landscapes.png"))
     return written
+
+
+def landscape_figure(rows: list[tuple[str, dict]]):
+    fig = plt.figure(figsize=(17, 3.5 * len(rows) + 0.5), layout="constrained")
+    for sub, (label, z) in zip(np.atleast_1d(fig.subfigures(len(rows), 1)), rows, strict=True):
+        sub.suptitle(label, fontsize=11, fontweight="bold")
+        axes = sub.subplots(1, 4)
+        extent = (z["s"].min(), z["s"].max(), z["a"].min(), z["a"].max())
+        # each landscape on its own color scale (a critic can be offset from Q* by far more than
+        # Q*'s range); the dotted line is its greedy action argmax_a Q(s, a), what the actor climbs to
+        for ax, (key, name) in zip(axes, (("q_train", "critic, T mode"), ("q_eval", "critic, E mode"), ("q_star", "Q*")), strict=False):
+            im = ax.imshow(z[key].T, origin="lower", extent=extent, aspect="auto", cmap="viridis")
+            sub.colorbar(im, ax=ax, label="Q*(s, a)" if key == "q_star" else "Q(s, a)")
+            ax.plot(z["policy_s"], z["optimal_a"], "w--", lw=1)
+            ax.plot(z["policy_s"], z["a"][0, z[key].argmax(1)], "k:", lw=1.5)
+            ax.plot(z["policy_s"], z["policy_a"], "r-", lw=1)
+            ax.set(title=name, xlabel="s", ylabel="a")
+        axes[3].plot(z["policy_s"], z["optimal_a"], "k--")
+        axes[3].plot(z["policy_s"], z["policy_a"], "r-")
+        axes[3].set(title="policy", xlabel="s", ylabel="a")
+    handles = [
+        plt.Line2D([], [], color="0.45", ls="--", label="optimal action -K s (white on the maps)"),
+        plt.Line2D([], [], color="r", label="the actor (E mode)"),
+        plt.Line2D([], [], color="k", ls=":", lw=1.5, label="the map's greedy action argmax_a Q"),
+    ]
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=10, frameon=False)
+    return fig
 
 
 def maze_layout() -> tuple[str, ...]:
@@ -485,10 +557,38 @@ def main(argv: list[str] | None = None) -> list[Path]:
         "--train-window", type=int, help="add the mean return of the training episodes of each run's last STEPS steps to summary.md"
     )
     parser.add_argument("--baseline", help="a configuration to test every other one against (permutation tests in summary.md)")
+    parser.add_argument(
+        "--compare",
+        type=Path,
+        nargs="+",
+        help="more folders of runs, shown and tested as runs of the root's study (e.g. the cells a check is compared with)",
+    )
+    parser.add_argument(
+        "--groups",
+        nargs="+",
+        help=f"LQR curve figure: a row per group, each a comma-separated list of configurations (default {LQR_ROW} a row)",
+    )
     args = parser.parse_args(argv)
     runs = [r for r in load_runs(args.root) if not args.configs or r.config in args.configs]
     if not runs:
         parser.error(f"no run (config.json) under {args.root}" + (f" of configurations {', '.join(args.configs)}" if args.configs else ""))
+    if args.compare:
+        studies = {r.study for r in runs}
+        if len(studies) > 1:
+            parser.error(f"--compare needs a root of one study; {args.root} holds {', '.join(sorted(studies))}")
+        # the compared runs join the root's study, so they share its figures and its permutation tests
+        runs += [
+            dataclasses.replace(r, study=runs[0].study)
+            for folder in args.compare
+            for r in load_runs(folder)
+            if not args.configs or r.config in args.configs
+        ]
+        keys = [(r.script, r.env_id, r.config, r.seed) for r in runs]
+        if twice := sorted({k for k in keys if keys.count(k) > 1}):
+            parser.error(f"--compare: runs of the same configuration and seed in two folders: {twice}")
+    groups = [g.split(",") for g in args.groups] if args.groups else None
+    if groups and (unknown := [c for g in groups for c in g if c not in {r.config for r in runs}]):
+        parser.error(f"--groups: no run of {', '.join(unknown)}")
     unfinished = [r for r in runs if r.status not in FINISHED]
     if not args.include_unfinished:
         runs = [r for r in runs if r.status in FINISHED]
@@ -500,7 +600,10 @@ def main(argv: list[str] | None = None) -> list[Path]:
     out = args.out or args.root / "plots"
     out.mkdir(parents=True, exist_ok=True)
     written = (
-        reward_figures(runs, out) + sweep_figures(runs, out, args.last) + lqr_figures(runs, out, args.lqr_steps) + maze_figures(runs, out)
+        reward_figures(runs, out)
+        + sweep_figures(runs, out, args.last)
+        + lqr_figures(runs, out, args.lqr_steps, groups)
+        + maze_figures(runs, out)
     )
     (out / "table.md").write_text(table(runs, args.last) + note)
     tests = tests_against(runs, args.last, args.baseline, args.train_window) if args.baseline else ""

@@ -210,7 +210,16 @@ PAPER_STUDIES = {
     "maze": 2,
     "lqr": 3,
 }
-CHECKS = {"lqr-modes": 9, "lqr-smoothing": 4, "maze-modes": 4, "maze-networks": 2, "pendulum-critic-i": 3, "pendulum-buffer-mix": 6, "sac-hopper": 3, "crossq-hopper": 3}
+CHECKS = {
+    "lqr-modes": 9,
+    "lqr-smoothing": 4,
+    "maze-modes": 4,
+    "maze-networks": 2,
+    "pendulum-critic-i": 3,
+    "pendulum-buffer-mix": 6,
+    "sac-hopper": 3,
+    "crossq-hopper": 3,
+}
 
 
 def test_every_study_expands_to_its_grid_and_parses_with_each_script():
@@ -459,7 +468,7 @@ def test_tiny_study_end_to_end_resumes_and_plots(tmp_path):
     plotted = run_cli("benchmark/plot.py", str(out), "--last", "1", cwd=tmp_path, timeout=60)
     assert plotted.returncode == 0, plotted.stderr
     plots = out / "plots"
-    for png in ("lqr__ddpg_mabn__rewards.png", "lqr__lqr.png", "maze__maze.png", "maze__ddpg_mabn__rewards.png"):
+    for png in ("lqr__ddpg_mabn__rewards.png", "lqr__lqr.png", "lqr__lqr_landscapes.png", "maze__maze.png", "maze__ddpg_mabn__rewards.png"):
         assert (plots / png).stat().st_size > 10_000
     configs, cells = table_cells((plots / "table.md").read_text(), "LQR-v0")
     means = {}
@@ -623,7 +632,10 @@ def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic(
     args = ddpg.Args(env_id="LQR-v0", actor_norm="none", critic_norm="bn", critic_hidden=(16,), actor_hidden=(8,), batch_size=32)
     env = ddpg.make_env("LQR-v0", 0)
     torch.manual_seed(0)
-    actor, qf = ddpg.Actor(env, args.actor_hidden, ddpg.norm_config(args, "none")), ddpg.Critic(env, args.critic_hidden, ddpg.norm_config(args, "bn"))
+    actor, qf = (
+        ddpg.Actor(env, args.actor_hidden, ddpg.norm_config(args, "none")),
+        ddpg.Critic(env, args.critic_hidden, ddpg.norm_config(args, "bn")),
+    )
     with torch.no_grad():
         for name, b in qf.named_buffers():
             if "running" in name:
@@ -701,3 +713,54 @@ def test_summary_train_return_averages_the_episodes_of_the_last_window(tmp_path)
     assert "| config | n | p, eval return | p, train return, last 2000 steps |" in summary
     origin_1 = next(r for r in plot.load_runs(root / "hop") if (r.config, r.seed) == ("Origin", 1))
     assert plot.train_return(origin_1, 10_000) == pytest.approx(3600 + 1)  # all five episodes
+
+
+def test_plot_compare_joins_the_roots_study_and_groups_set_the_lqr_rows(tmp_path, monkeypatch, capsys):
+    # bugs caught: --compare's runs dropped, or left in their own study (a figure of their own, no test against the
+    # root's configurations, as lqr_smoothing.png first lacked the unsmoothed cells); --groups ignored (every
+    # configuration in every row) or a configuration changing color between rows; the cost panel plotting the
+    # return itself (negative, so nothing on its log axis); the same run counted twice from two folders
+    plot = load_script("benchmark/plot.py")
+    figures = {}  # file name -> per axes, its labelled lines as (label, color, xy)
+    save = plot.save
+
+    def spy_save(fig, path):
+        figures[path.name] = [
+            [(line.get_label(), line.get_color(), line.get_xydata().copy()) for line in ax.lines if not line.get_label().startswith("_")]
+            for ax in fig.axes
+        ]
+        return save(fig, path)
+
+    monkeypatch.setattr(plot, "save", spy_save)
+    runs = {("smooth", "ETT+smooth"): 1.0, ("modes", "ETT"): 10.0, ("modes", "TTT"): 100.0, ("modes", "Origin"): 0.01}
+    for (study, config), error in runs.items():
+        for seed in (1, 2):
+            scalars = {
+                plot.EVAL: [(10, -2 * error * seed), (20, -error * seed)],
+                "diagnostics/q_star_error": [(10, 2 * error * seed), (20, error * seed)],
+                "diagnostics/policy_gain_error": [(10, 0.5), (20, 0.4)],
+            }
+            fake_run(tmp_path / study, study, "ddpg_mabn.py", "LQR-v0", config, seed, scalars)
+    argv = [str(tmp_path / "smooth" / "smooth"), "--compare", str(tmp_path / "modes" / "modes"), "--configs", "ETT", "ETT+smooth", "TTT"]
+    written = {p.name for p in plot.main([*argv, "--groups", "ETT,ETT+smooth", "TTT", "--baseline", "ETT"])}
+    assert "smooth__lqr.png" in written and "modes__lqr.png" not in written
+    axes = figures["smooth__lqr.png"]  # two rows of (Q* error, gain error, cost, legend)
+    assert [label for label, _, _ in axes[0]] == ["ETT (2 seeds)", "ETT+smooth (2 seeds)"]  # in the group's order
+    assert [label for label, _, _ in axes[4]] == ["TTT (2 seeds)"]
+    colors = {label: color for ax in axes for label, color, _ in ax}
+    assert all(colors[label] == color for ax in axes for label, color, _ in ax) and len(set(colors.values())) == 3
+    ett = {label: xy for label, _, xy in axes[0]}["ETT (2 seeds)"]
+    np.testing.assert_allclose(ett, [[10, 2 * 10 * 1.5], [20, 10 * 1.5]])  # the mean over seeds 1 and 2
+    cost = {label: xy for label, _, xy in axes[2]}["ETT (2 seeds)"]
+    np.testing.assert_allclose(cost, [[10, 2 * 10 * 1.5], [20, 10 * 1.5]])  # -return
+    summary = (tmp_path / "smooth" / "smooth" / "plots" / "summary.md").read_text()
+    assert "| LQR-v0 | ETT | 2 | 0 |" in summary and "| LQR-v0 | Origin |" not in summary
+    # the test against ETT, from the compared folder: seeds 1, 2 at 1, 2 against 10, 20, fully split: 2 of C(4, 2)
+    assert re.search(r"\| ETT\+smooth \| 2 vs 2 \| 0\.333 \| 0\.333 \|", summary)
+    fake_run(tmp_path / "smooth", "smooth", "ddpg_mabn.py", "LQR-v0", "Origin", 1, {plot.EVAL: [(10, -1.0)]})
+    with pytest.raises(SystemExit):  # Origin's seed 1 in both folders
+        plot.main([*argv[:3], "--configs", "Origin"])
+    assert "runs of the same configuration and seed in two folders: [('ddpg_mabn.py', 'LQR-v0', 'Origin', 1)]" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a group names a configuration no run has
+        plot.main([*argv, "--groups", "ETT,ETT-smooth"])
+    assert "--groups: no run of ETT-smooth" in capsys.readouterr().err
