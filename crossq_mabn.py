@@ -16,6 +16,15 @@ MA-BN is actor TT, critic ETT; the original CrossQ is actor TE, critic ETT. Acti
 always run every network in E mode. As in CrossQ's code (SB3/SBX), actions live in [-1, 1] everywhere but
 in env.step: the actor's tanh output, the replay buffer and the critic all use [-1, 1], and only the
 environment gets them rescaled to its bounds (random warm-up actions are scaled the other way).
+
+BatchRenorm's warm-up (--brn-warmup-steps, 100k) counts updates, as CrossQ's code advances a layer's step count in
+the T passes whose running statistics it keeps: the critic's once per critic update with Critic-II/III in T, the
+actor's once per actor update with Actor-I in T (300k critic updates at policy delay 3), or, for an actor whose
+Actor-I runs in E, once per T Actor-II. Here every T pass moves the running statistics, but a T Critic-I, and a T
+Actor-II beside a T Actor-I, do not count (the authors' code drops their updates).
+Initialization departs from CrossQ's: its flax Dense layers (CrossQ's, SBX's and the authors' code) start with
+lecun-normal weights and zero biases; here PyTorch's nn.Linear default (uniform weights and biases, a third of that
+weight variance), as EnsembleLinear is shared by all five scripts and changing it would change every archived run.
 """
 
 import json
@@ -58,7 +67,7 @@ class Args:
     eager); the first updates compile (a minute or more on a CPU), later ones never recompile"""
     cudagraphs: bool = False
     """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it
-    (tensordict's CudaGraphModule, as in LeanRL); under brn, recording waits until --brn-warmup-steps have passed"""
+    (tensordict's CudaGraphModule, as in LeanRL); under brn, recording waits until BatchRenorm's warm-up has passed"""
     track: bool = False
     """log to Weights and Biases as well (needs `pip install wandb`)"""
     wandb_project_name: str = "ma-bn"
@@ -116,7 +125,9 @@ class Args:
     bn_eps: float | None = None
     """norm epsilon; default 1e-5 for bn, CrossQ's 1e-3 for brn"""
     brn_warmup_steps: int = 100_000
-    """training forwards of each BatchRenorm layer that behave as plain BN (CrossQ: 100k)"""
+    """updates of each network during which its BatchRenorm layers behave as plain BN, as in CrossQ's code (100k):
+    critic updates for the critic, actor updates for the actor (300k critic updates at --policy-delay 3); an
+    actor whose Actor-I runs in E counts its Actor-II passes instead (one per critic update)"""
     brn_rmax: float = 3.0
     """BatchRenorm's clip of r"""
     brn_dmax: float = 5.0
@@ -257,6 +268,8 @@ class NormConfig:
     brn_warmup_steps: int = 100_000
     brn_rmax: float = 3.0
     brn_dmax: float = 5.0
+    # one step of BatchRenorm's warm-up: each training forward, or each count_warmup call (CrossQ's own updates)
+    brn_count: Literal["forwards", "updates"] = "forwards"
 
 
 class MemberBatchNorm(nn.BatchNorm1d):
@@ -283,6 +296,10 @@ class MemberBatchNorm(nn.BatchNorm1d):
             raise ValueError(f"Expected more than 1 value per channel when training, got a batch of {n}")
         var = inv_std.pow(-2).sub_(self.eps).mul_(n / (n - 1))
         torch._foreach_lerp_([self.running_mean, self.running_var], [mean, var], self.momentum)
+        self.count_forward()
+
+    def count_forward(self) -> None:
+        """BatchNorm1d's count of training forwards."""
         self.num_batches_tracked.add_(1)
 
     def reference_forward(self, x: torch.Tensor, n: int) -> torch.Tensor:
@@ -310,28 +327,43 @@ def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor 
 class BatchRenorm(MemberBatchNorm):
     """Batch Renormalization (Ioffe 2017) as CrossQ uses it.
 
-    For the first `warmup_steps` training forwards it is exactly BatchNorm1d. After that the batch is
+    For its first `warmup_steps` steps it is exactly BatchNorm1d. After that the batch is
     normalized with its own statistics and corrected towards the running ones:
     x_hat = (x - mu_B) / sigma_B * r + d, r = clip(sigma_B / sigma, 1/rmax, rmax),
     d = clip((mu_B - mu) / sigma, -dmax, dmax), with r and d detached. Eval mode uses running stats.
-    The count of training forwards is BatchNorm1d's `num_batches_tracked` buffer, so a state dict
-    restores the warmup state; `host_steps` mirrors it so forward() branches without a device sync.
+    A step is a training forward, or with counts_forwards False (CrossQ, whose code counts the network's
+    updates) a call of count_warmup. The count is BatchNorm1d's `num_batches_tracked` buffer, so a state
+    dict restores the warmup state; `host_steps` mirrors it so forward() branches without a device sync.
     """
 
-    def __init__(self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float):
+    def __init__(
+        self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float, counts_forwards: bool = True
+    ):
         super().__init__(features, eps=eps, momentum=momentum)
-        self.warmup_steps, self.rmax, self.dmax = warmup_steps, rmax, dmax
+        self.warmup_steps, self.rmax, self.dmax, self.counts_forwards = warmup_steps, rmax, dmax, counts_forwards
         self.host_steps = 0
+        self.renormalized = False  # whether the last training forward renormalized (for reference_forward)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self.host_steps = int(self.num_batches_tracked)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.training or self.host_steps < self.warmup_steps:
-            self.host_steps += self.training
-            return super().forward(x)
+    def count_forward(self) -> None:
+        if self.counts_forwards:
+            self.count_step()
+
+    def count_step(self) -> None:
+        """One step of the warm-up, on the host and in the state dict."""
         self.host_steps += 1
+        self.num_batches_tracked.add_(1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training:
+            return super().forward(x)
+        if self.host_steps < self.warmup_steps:
+            self.renormalized = False
+            return super().forward(x)
+        self.renormalized = True
         with torch.no_grad():  # r and d need the batch statistics first: one more pass over x
             _, mean, inv_std = group_norm(x, None, None, self.eps)
         # BN with r and d folded into its affine; r and d are detached, so the gradient is BN's with weight r * weight
@@ -349,7 +381,7 @@ class BatchRenorm(MemberBatchNorm):
         return r * self.weight, torch.addcmul(self.bias, d, self.weight)
 
     def reference_forward(self, x: torch.Tensor, n: int) -> torch.Tensor:
-        if self.host_steps <= self.warmup_steps:  # the last T pass was still plain BN
+        if not self.renormalized:  # the last T pass was still plain BN
             return super().reference_forward(x, n)
         x2 = x.reshape(1, -1, x.shape[-1])
         var, mean = torch.var_mean(x2[..., :n], dim=(0, 2), unbiased=False)
@@ -378,7 +410,8 @@ def make_norm(cfg: NormConfig, members: int, features: int) -> nn.Module:
     if cfg.kind == "brn":
         momentum = 0.01 if cfg.momentum is None else cfg.momentum
         eps = 1e-3 if cfg.eps is None else cfg.eps
-        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax)
+        counts_forwards = cfg.brn_count == "forwards"
+        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards)
     if cfg.kind == "ln":
         return MemberLayerNorm(members, features)
     return nn.Identity()
@@ -446,6 +479,13 @@ def set_mode(net: nn.Module, letter: str) -> None:
         net.train(training)
 
 
+def count_warmup(net: nn.Module) -> None:
+    """One step of the warm-up of every BatchRenorm layer of `net` that counts updates, not forwards."""
+    for layer in net.modules():
+        if isinstance(layer, BatchRenorm) and not layer.counts_forwards:
+            layer.count_step()
+
+
 def norm_buffers(net: nn.Module) -> list[torch.Tensor]:
     """The float buffers of the norm layers (running mean and variance)."""
     return [b for b in net.buffers() if b.is_floating_point()]
@@ -473,8 +513,9 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # future depends on: the state dicts of networks, optimizers and replay buffer, plain tensors (log-alpha),
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
-CHECKPOINT_FORMAT = 2  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
+CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
 # 2: evaluations cut short by a stop signal (eval_due), the maze's visited cells, CrossQ's actions stored in [-1, 1]
+# 3: CrossQ's BatchRenorm num_batches_tracked counts the network's updates, no longer its training forwards
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
@@ -933,6 +974,13 @@ def update_critic(
     q_optimizer.zero_grad(set_to_none=True)
     metrics = passes(data, actor, qf, alpha, args)
     q_optimizer.step()
+    # BatchRenorm's warm-up counts the T passes whose running statistics CrossQ's code keeps (see the docstring at the
+    # top): the critic's Critic-II/III here, and Actor-II for an actor whose Actor-I runs in E (the authors' _train
+    # keeps a T Actor-II's update only then)
+    if "T" in args.critic_modes[1:]:
+        count_warmup(qf)
+    if args.actor_modes == "ET":
+        count_warmup(actor)
     return metrics
 
 
@@ -999,6 +1047,8 @@ def update_actor(
         alpha_optimizer.zero_grad(set_to_none=True)
     metrics = passes(data, mix, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
     actor_optimizer.step()
+    if args.actor_modes[0] == "T":  # the actor's warm-up counts its own updates (see update_critic)
+        count_warmup(actor)
     if alpha_optimizer is not None:
         alpha_optimizer.step()
         alpha.copy_(log_alpha.detach().exp())
@@ -1046,8 +1096,21 @@ def compile_passes(passes, backend: str = "inductor"):
     return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
 
 
+def cudagraph_warmups(args: Args) -> tuple[int, int]:
+    """CudaGraphModule's `warmup` for the critic step and the actor step under --cudagraphs: the call that records
+    each, once every graph its calls need is compiled (the first calls may compile up to three per step) and past
+    BatchRenorm's warm-up switch, whose recorded branch every replay repeats. The critic's count, and that of an actor
+    whose Actor-I runs in E, reach --brn-warmup-steps within as many critic steps; an actor whose Actor-I runs in T
+    counts actor steps, so a critic step whose Actor-II runs that actor in T waits policy_delay times as long."""
+    brn = args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0
+    return 10 + brn * (args.policy_delay if args.actor_modes == "TT" else 1), 10 + brn
+
+
 def norm_config(args: Args, kind: NormKind) -> NormConfig:
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+    # BatchRenorm's warm-up counts updates, which update_critic and update_actor count (count_warmup)
+    return NormConfig(
+        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax, "updates"
+    )
 
 
 def package_versions() -> dict[str, str]:
@@ -1095,6 +1158,8 @@ def main(args: Args) -> dict:
     device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
 
     env = make_env(args.env_id, args.seed)
+    # the evaluation env is seeded seed + 10_000, apart from training's, where the authors' CrossQ/train.py seeds it with
+    # the run's seed (make_vec_env(..., seed=seed)). Kept: another seed would change every archived evaluation
     eval_env = make_env(
         args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
     )
@@ -1112,7 +1177,8 @@ def main(args: Args) -> dict:
     rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
 
     # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
-    # --cudagraphs each whole step (optimizer included) recorded on its tenth call and replayed after that.
+    # --cudagraphs each whole step (optimizer included) recorded on its tenth call (under brn after BatchRenorm's
+    # warm-up, cudagraph_warmups) and replayed after that.
     critic_step_passes, actor_step_passes = critic_passes, actor_passes
     if args.compile:
         critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
@@ -1128,10 +1194,8 @@ def main(args: Args) -> dict:
     if args.cudagraphs:
         from tensordict.nn import CudaGraphModule
 
-        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
-        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
-        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
-        critic_step, actor_step = CudaGraphModule(critic_step, warmup=warmup), CudaGraphModule(actor_step, warmup=warmup)
+        critic_warmup, actor_warmup = cudagraph_warmups(args)
+        critic_step, actor_step = CudaGraphModule(critic_step, warmup=critic_warmup), CudaGraphModule(actor_step, warmup=actor_warmup)
 
     summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
     start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation

@@ -48,6 +48,9 @@ E_pi[alpha log pi - Qbar] + beta * MSE(H, H_old). Where this script departs from
   scaled by alpha, which Adam's normalization mostly absorbs; --alpha-lr 3e-4 is theirs.
 - Environment: gymnasium's AtariPreprocessing (frameskip 1, no sticky actions) instead of their
   baselines wrappers; FIRE after every reset and EpisodicLife as theirs.
+- Entropy penalty under MA-BN: H_old is the acting policy's entropy (E mode, running statistics) and H is
+  Actor-I's (T under MA-BN, batch statistics), so the penalty also pulls the batch-statistics policy towards the
+  running-statistics one, a regularizer that their code, without BN, does not have.
 """
 
 import copy
@@ -174,7 +177,8 @@ class Args:
     bn_eps: float | None = None
     """norm epsilon; default 1e-5 for bn, 1e-3 for brn"""
     brn_warmup_steps: int = 100_000
-    """training forwards of each BatchRenorm layer that behave as plain BN"""
+    """training forwards of each BatchRenorm layer that behave as plain BN (crossq_mabn.py counts updates instead, as
+    CrossQ's code)"""
     brn_rmax: float = 3.0
     """BatchRenorm's clip of r"""
     brn_dmax: float = 5.0
@@ -381,6 +385,8 @@ class NormConfig:
     brn_warmup_steps: int = 100_000
     brn_rmax: float = 3.0
     brn_dmax: float = 5.0
+    # one step of BatchRenorm's warm-up: each training forward, or each count_warmup call (CrossQ's own updates)
+    brn_count: Literal["forwards", "updates"] = "forwards"
 
 
 class MemberBatchNorm(nn.BatchNorm1d):
@@ -407,6 +413,10 @@ class MemberBatchNorm(nn.BatchNorm1d):
             raise ValueError(f"Expected more than 1 value per channel when training, got a batch of {n}")
         var = inv_std.pow(-2).sub_(self.eps).mul_(n / (n - 1))
         torch._foreach_lerp_([self.running_mean, self.running_var], [mean, var], self.momentum)
+        self.count_forward()
+
+    def count_forward(self) -> None:
+        """BatchNorm1d's count of training forwards."""
         self.num_batches_tracked.add_(1)
 
     def reference_forward(self, x: torch.Tensor, n: int) -> torch.Tensor:
@@ -434,28 +444,43 @@ def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor 
 class BatchRenorm(MemberBatchNorm):
     """Batch Renormalization (Ioffe 2017) as CrossQ uses it.
 
-    For the first `warmup_steps` training forwards it is exactly BatchNorm1d. After that the batch is
+    For its first `warmup_steps` steps it is exactly BatchNorm1d. After that the batch is
     normalized with its own statistics and corrected towards the running ones:
     x_hat = (x - mu_B) / sigma_B * r + d, r = clip(sigma_B / sigma, 1/rmax, rmax),
     d = clip((mu_B - mu) / sigma, -dmax, dmax), with r and d detached. Eval mode uses running stats.
-    The count of training forwards is BatchNorm1d's `num_batches_tracked` buffer, so a state dict
-    restores the warmup state; `host_steps` mirrors it so forward() branches without a device sync.
+    A step is a training forward, or with counts_forwards False (CrossQ, whose code counts the network's
+    updates) a call of count_warmup. The count is BatchNorm1d's `num_batches_tracked` buffer, so a state
+    dict restores the warmup state; `host_steps` mirrors it so forward() branches without a device sync.
     """
 
-    def __init__(self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float):
+    def __init__(
+        self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float, counts_forwards: bool = True
+    ):
         super().__init__(features, eps=eps, momentum=momentum)
-        self.warmup_steps, self.rmax, self.dmax = warmup_steps, rmax, dmax
+        self.warmup_steps, self.rmax, self.dmax, self.counts_forwards = warmup_steps, rmax, dmax, counts_forwards
         self.host_steps = 0
+        self.renormalized = False  # whether the last training forward renormalized (for reference_forward)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
         self.host_steps = int(self.num_batches_tracked)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not self.training or self.host_steps < self.warmup_steps:
-            self.host_steps += self.training
-            return super().forward(x)
+    def count_forward(self) -> None:
+        if self.counts_forwards:
+            self.count_step()
+
+    def count_step(self) -> None:
+        """One step of the warm-up, on the host and in the state dict."""
         self.host_steps += 1
+        self.num_batches_tracked.add_(1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training:
+            return super().forward(x)
+        if self.host_steps < self.warmup_steps:
+            self.renormalized = False
+            return super().forward(x)
+        self.renormalized = True
         with torch.no_grad():  # r and d need the batch statistics first: one more pass over x
             _, mean, inv_std = group_norm(x, None, None, self.eps)
         # BN with r and d folded into its affine; r and d are detached, so the gradient is BN's with weight r * weight
@@ -473,7 +498,7 @@ class BatchRenorm(MemberBatchNorm):
         return r * self.weight, torch.addcmul(self.bias, d, self.weight)
 
     def reference_forward(self, x: torch.Tensor, n: int) -> torch.Tensor:
-        if self.host_steps <= self.warmup_steps:  # the last T pass was still plain BN
+        if not self.renormalized:  # the last T pass was still plain BN
             return super().reference_forward(x, n)
         x2 = x.reshape(1, -1, x.shape[-1])
         var, mean = torch.var_mean(x2[..., :n], dim=(0, 2), unbiased=False)
@@ -502,7 +527,8 @@ def make_norm(cfg: NormConfig, members: int, features: int) -> nn.Module:
     if cfg.kind == "brn":
         momentum = 0.01 if cfg.momentum is None else cfg.momentum
         eps = 1e-3 if cfg.eps is None else cfg.eps
-        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax)
+        counts_forwards = cfg.brn_count == "forwards"
+        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards)
     if cfg.kind == "ln":
         return MemberLayerNorm(members, features)
     return nn.Identity()
@@ -570,6 +596,13 @@ def set_mode(net: nn.Module, letter: str) -> None:
         net.train(training)
 
 
+def count_warmup(net: nn.Module) -> None:
+    """One step of the warm-up of every BatchRenorm layer of `net` that counts updates, not forwards."""
+    for layer in net.modules():
+        if isinstance(layer, BatchRenorm) and not layer.counts_forwards:
+            layer.count_step()
+
+
 def norm_buffers(net: nn.Module) -> list[torch.Tensor]:
     """The float buffers of the norm layers (running mean and variance)."""
     return [b for b in net.buffers() if b.is_floating_point()]
@@ -597,8 +630,9 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # future depends on: the state dicts of networks, optimizers and replay buffer, plain tensors (log-alpha),
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
-CHECKPOINT_FORMAT = 2  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
+CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
 # 2: evaluations cut short by a stop signal (eval_due), the maze's visited cells, CrossQ's actions stored in [-1, 1]
+# 3: CrossQ's BatchRenorm num_batches_tracked counts the network's updates, no longer its training forwards
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
@@ -1423,6 +1457,8 @@ def main(args: Args) -> dict:
     device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
 
     env = make_env(args.env_id, args.seed, True, args.max_episode_frames)
+    # the evaluation env is seeded seed + 10_000, apart from training's, where the SD-SAC authors seed theirs with the
+    # run's seed (test_envs.seed(seed)). Kept: another seed would change every archived evaluation
     eval_env = make_env(
         args.env_id,
         args.seed + 10_000,

@@ -355,7 +355,8 @@ STUDIES: dict[str, Study] = {
         (Grid("sac_mabn.py", ("Hopper-v4",), NORMS, budget=(30_000, 5000, 1000)),),
         check=True,
     ),
-    # the BRN warm-up stays CrossQ's 100k forwards, so in 30k steps the BRN layers act as BatchNorm throughout
+    # the BRN warm-up stays CrossQ's 100k updates of each network (critic updates, actor updates), so in 30k steps
+    # the BRN layers act as BatchNorm throughout
     "crossq-hopper": Study(
         "CrossQ Hopper-v4, critic width 256, 30k steps: Critic-I T / E / mixdata, actor TE",
         (
@@ -380,7 +381,7 @@ def budget_flags(script: str, env_id: str, scale: float, budget: tuple[int, int,
         "learning-starts": str(warmup_s),
         "eval-freq": str(max(int(eval_freq * scale), min(eval_freq, total_s // 10), 1)),
     }
-    if script == "crossq_mabn.py":
+    if script == "crossq_mabn.py":  # CrossQ's 100k updates of each network, scaled with the run: the same share of it
         flags["brn-warmup-steps"] = str(int(100_000 * scale))
     if script == "drqv2_mabn.py":
         flags["stddev-schedule"] = f"linear(1.0,0.1,{max(int(500_000 * scale), 1)})"

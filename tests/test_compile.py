@@ -94,8 +94,8 @@ def agent(name: str, actor_modes: str, critic_modes: str, **flags):
 
 
 def warmup_steps(a) -> int:
-    """Steps until each update step has run twice: BatchRenorm's count of training forwards is a constant in the first
-    graph and an integer input from the second on (dynamo's automatic dynamic), a recompile within the first updates."""
+    """Steps until each update step has run twice: BatchRenorm's warm-up count is a constant in the first graph and an
+    integer input from the second on (dynamo's automatic dynamic), a recompile within the first updates."""
     return 2 * (a.args.policy_delay if a.m.__name__ == "crossq_mabn" else a.args.policy_frequency)
 
 
@@ -163,12 +163,14 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
         torch.testing.assert_close(getattr(compiled, net).state_dict(), getattr(eager, net).state_dict())
 
 
-def test_batch_renorm_recompiles_once_when_its_warmup_ends():
-    # bugs caught: BatchRenorm's host-side count of training forwards read as a constant (a recompile at every step
-    # until dynamo gives up and runs eagerly), the warm-up switch missed by the compiled graph (plain BN forever)
+@pytest.mark.parametrize("count", ["forwards", "updates"])
+def test_batch_renorm_recompiles_once_when_its_warmup_ends(count):
+    # bugs caught: BatchRenorm's host-side warm-up count read as a constant (a recompile at every step until dynamo
+    # gives up and runs eagerly), whether its forward advances it or count_warmup does outside the graph (CrossQ's
+    # updates); the warm-up switch missed by the compiled graph (plain BN forever), or not recorded in `renormalized`
     m = script("crossq")
     torch.manual_seed(0)
-    net = m.MLP(3, (8,), 1, m.NormConfig("brn", brn_warmup_steps=3), members=2)
+    net = m.MLP(3, (8,), 1, m.NormConfig("brn", brn_warmup_steps=3, brn_count=count), members=2)
     reference = copy.deepcopy(net)
 
     def passes(net, x):
@@ -183,10 +185,16 @@ def test_batch_renorm_recompiles_once_when_its_warmup_ends():
     for step in range(8):
         x = torch.randn(B, 3) + step
         torch.testing.assert_close(compiled(net, x), passes(reference, x))
+        if count == "updates":
+            m.count_warmup(net)
+            m.count_warmup(reference)
         graphs.append(counters["stats"]["unique_graphs"])
     # a constant count at the first call, an integer input from the second, the switch at the fourth (count 3)
     assert graphs == [1, 2, 2, 3, 3, 3, 3, 3], graphs
     torch.testing.assert_close(net.state_dict(), reference.state_dict())
+    # the compiled passes record their branch as eager ones do (the Q bias of a T Critic-I reads it)
+    layers = [layer for layer in net.modules() if isinstance(layer, m.BatchRenorm)]
+    assert layers and all(layer.renormalized for layer in layers)
 
 
 def test_main_compiles_each_step_once(tmp_path, monkeypatch):

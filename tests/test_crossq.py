@@ -62,7 +62,9 @@ def random_batch(n: int, seed: int) -> "cq.Batch":
 
 def build(norm: str = "bn", **overrides):
     """Tiny actor and critic with their optimizers, as main() builds them."""
-    args = cq.Args(actor_norm=norm, critic_norm=norm, actor_hidden=(8, 8), critic_width=8, brn_warmup_steps=0, **overrides)
+    args = cq.Args(
+        **{"actor_norm": norm, "critic_norm": norm, "actor_hidden": (8, 8), "critic_width": 8, "brn_warmup_steps": 0} | overrides
+    )
     torch.manual_seed(0)
     actor = cq.Actor(FAKE_ENV, args.actor_hidden, cq.norm_config(args, args.actor_norm))
     qf = cq.TwinCritic(FAKE_ENV, args.critic_width, cq.norm_config(args, args.critic_norm))
@@ -575,6 +577,118 @@ def test_brn_state_dict_restores_the_warmup_count():
     out_trained, out_restored, out_fresh = trained(x), restored(x), fresh(x)
     assert torch.equal(out_trained, out_restored)  # both past warmup: renormalized
     assert not torch.allclose(out_trained, out_fresh, atol=1e-3)  # still warming up: plain BN
+
+
+def reference_warmup_counts(actor_modes: str, critic_modes: str, critic_updates: int, delay: int) -> list[tuple[str, int, int]]:
+    """(update, actor's count, critic's count) after each update of the first `critic_updates` critic updates (and the
+    actor updates among them) in the authors' SBX (CrossQ/sbx/sac/sac.py), whose update_mode letters are [Actor-I,
+    Actor-II, Critic-I, Critic-II, Critic-III]: a T apply advances a BatchRenorm's `steps` where its batch_stats are
+    kept. update_critic keeps the joint pass (crossq_style needs Critic-II = Critic-III); update_actor keeps Actor-I's
+    and drops Critic-I's (`qf_pi, _ = ...`); _train keeps Actor-II's (actor_state_updates) only `if update_mode[0] ==
+    "E"`. adityab/CrossQ and araffin/sbx run Actor-I and the joint pass in T, Actor-II and Critic-I in E: the same."""
+    mode, actor, critic, after = actor_modes + critic_modes, 0, 0, []
+    for n in range(1, critic_updates + 1):
+        critic += mode[3] == "T"
+        actor += mode[1] == "T" and mode[0] == "E"
+        after.append(("critic", actor, critic))
+        if n % delay == 0:
+            actor += mode[0] == "T"
+            after.append(("actor", actor, critic))
+    return after
+
+
+def brn_layers(net: torch.nn.Module) -> list["cq.BatchRenorm"]:
+    return [m for m in net.modules() if isinstance(m, cq.BatchRenorm)]
+
+
+def record_brn_branches(nets: dict[str, torch.nn.Module], seen: list, context=lambda: None) -> None:
+    """On each T pass of a network: (its name, whether its first BatchRenorm renormalized, context())."""
+    for name, net in nets.items():
+
+        def hook(module, inputs, output, name=name):
+            if module.training:
+                seen.append((name, module.renormalized, context()))
+
+        brn_layers(net)[0].register_forward_hook(hook)
+
+
+@pytest.mark.parametrize(("actor_modes", "critic_modes"), [("TT", "ETT"), ("TT", "TTT"), ("ET", "ETT"), ("TE", "TTT")])
+def test_brn_warmup_counts_updates_as_crossqs_code(actor_modes, critic_modes):
+    # bug caught: BatchRenorm counting its training forwards (brn_count "forwards" in norm_config), so that Actor-II's
+    # T passes advance the TT actor's count (it left its warm-up after 30 of the 90 critic updates CrossQ waits here)
+    # and a T Critic-I's the critic's: counts of 60 and 60 instead of 15 and 45 after 45 updates
+    warmup, delay = 10, 3
+    m = build("brn", actor_modes=actor_modes, critic_modes=critic_modes, brn_warmup_steps=warmup, policy_delay=delay)
+    expected = iter(reference_warmup_counts(actor_modes, critic_modes, 45, delay))
+    now = {"actor": 0, "critic": 0}  # the reference counts while an update runs
+    seen = []
+    record_brn_branches({"actor": m.actor, "critic": m.qf}, seen, lambda: dict(now))
+    for i, (update, actor_count, critic_count) in enumerate(expected):
+        data = random_batch(B, seed=i)
+        if update == "critic":
+            cq.update_critic(data, m.actor, m.qf, m.alpha, m.q_opt, m.args)
+        else:
+            cq.update_actor(data, None, m.actor, m.qf, m.log_alpha, m.alpha, m.actor_opt, m.alpha_opt, -float(ACT_DIM), m.args)
+        now = {"actor": actor_count, "critic": critic_count}
+        for name, net in (("actor", m.actor), ("critic", m.qf)):
+            counts = {(layer.host_steps, int(layer.num_batches_tracked)) for layer in brn_layers(net)}
+            assert counts == {(now[name], now[name])}, (update, name, counts, now)
+    # every T pass took the branch of the reference count at its time: plain BN below --brn-warmup-steps, then renormalizing
+    assert all(renormalized == (counts[name] >= warmup) for name, renormalized, counts in seen)
+    for name in ("actor", "critic"):  # and each network went through its switch within the run
+        assert {r for net, r, _ in seen if net == name} == {False, True}, name
+
+
+@pytest.mark.parametrize(("actor_modes", "critic_modes"), [("TT", "ETT"), ("TT", "TTT"), ("ET", "TTT"), ("TE", "ETT")])
+def test_cudagraphs_record_each_step_past_every_warmup_switch(actor_modes, critic_modes):
+    # bug caught: the critic step recorded after --brn-warmup-steps + 10 calls under actor TT, when the actor has had a
+    # third as many updates: its Actor-II is still plain BN, and every replay would repeat that branch for good
+    warmup, delay = 10, 3
+    m = build("brn", actor_modes=actor_modes, critic_modes=critic_modes, brn_warmup_steps=warmup, policy_delay=delay)
+    record = dict(zip(("critic", "actor"), cq.cudagraph_warmups(m.args), strict=True))
+    seen = []
+    record_brn_branches({"actor": m.actor, "critic": m.qf}, seen)
+    state = ("actor", "qf", "q_opt", "actor_opt", "log_alpha", "alpha", "alpha_opt")
+
+    def step(kind: str, data) -> None:
+        if kind == "critic":
+            cq.update_critic(data, m.actor, m.qf, m.alpha, m.q_opt, m.args)
+        else:
+            cq.update_actor(data, None, m.actor, m.qf, m.log_alpha, m.alpha, m.actor_opt, m.alpha_opt, -float(ACT_DIM), m.args)
+
+    branches, calls = {}, {"critic": 0, "actor": 0}
+    for n in range(1, record["critic"] + record["actor"] * delay + 1):
+        data = random_batch(B, seed=n)
+        for kind in ("critic", "actor") if n % delay == 0 else ("critic",):
+            calls[kind] += 1
+            step(kind, data)
+            if calls[kind] == record[kind]:
+                # CudaGraphModule's `warmup`-th call runs the step (the update above), then runs it again under capture,
+                # whose branches every replay repeats: that run here, on a copy that is then dropped
+                saved = copy.deepcopy({k: getattr(m, k) for k in state})
+                seen.clear()
+                step(kind, data)
+                branches[kind] = [renormalized for _, renormalized, _ in seen]
+                for k, v in saved.items():
+                    setattr(m, k, v)
+    assert branches["critic"] and branches["actor"]  # each step has a T pass of BatchRenorm to record
+    assert all(branches["critic"]) and all(branches["actor"]), branches
+
+
+def test_main_counts_the_brn_warmup_in_updates(tmp_path, monkeypatch):
+    # bug caught: a training loop whose updates do not advance the warm-up as the update functions do (counts of
+    # training forwards in model.pt: 80 for the actor, 80 for the critic, instead of 20 and 60)
+    monkeypatch.chdir(tmp_path)
+    args = cq.Args(env_id="Pendulum-v1", total_timesteps=100, learning_starts=40, batch_size=8, actor_hidden=(8,), critic_width=8)
+    args.actor_modes, args.critic_modes, args.brn_warmup_steps, args.policy_delay = "TT", "TTT", 10, 3
+    args.eval_freq, args.eval_episodes, args.checkpoint_freq, args.save_model = 1000, 1, 0, True
+    summary = cq.main(args)
+    assert summary["status"] == "completed" and summary["updates"] == 60
+    saved = torch.load(os.path.join(summary["run_dir"], "model.pt"))
+    (_, actor_count, critic_count) = reference_warmup_counts("TT", "TTT", 60, 3)[-1]
+    for net, count in (("actor", actor_count), ("qf", critic_count)):
+        tracked = {int(v) for k, v in saved[net].items() if k.endswith("num_batches_tracked")}
+        assert tracked == {count}, (net, tracked)
 
 
 # ---- networks and defaults ----
