@@ -1087,7 +1087,7 @@ def evaluate(
 
 def compile_passes(passes, backend: str = "inductor"):
     """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
+    into it (trace_autograd_ops) and BatchRenorm's host-side warm-up count (of updates, here) read as an integer input
     rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
     breaks do not depend on the backend.)"""
     # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
