@@ -1108,8 +1108,8 @@ def main(args: Args) -> dict:
     device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
 
     env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL evaluates only after training
-    # (cleanrl_utils/evals: make_env with seed 0, an unseeded reset). Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL's sac_continuous_action has no
+    # evaluation (nor a cleanrl_utils/evals entry). Kept: another seed would change every archived evaluation
     eval_env = make_env(
         args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
     )
