@@ -738,6 +738,32 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
     return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
 
 
+# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
+# get_mc_return_with_entropy_on_reset), which the authors' SAC and CrossQ runs log (-eval_qbias 1): stochastic
+# episodes from a reset, each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
+SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
+
+
+def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
+    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
+    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+    Q(s_t, a_t) holds no bonus for a_t itself. (The authors' JAX port instead pairs r_t with log pi(a_t|s_t) and drops
+    the last step's: one step's entropy more, which the soft target y = r + gamma (Q' - alpha log pi') does not add.)"""
+    extra = np.zeros(len(rewards))
+    for t in reversed(range(len(rewards) - n)):
+        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
+    return discounted_returns(rewards, gamma) + extra
+
+
+def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
+    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
+    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
 class Progress:
     """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
     the output is a file (SLURM logs). Each shows step/total, steps per second, the last episode's return and ETA."""
@@ -796,11 +822,15 @@ class Actor(nn.Module):
         mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparameterized action in [-1, 1] and its log-probability. As in CrossQ (SB3/SBX), the density is the
-        tanh-squashed Gaussian's in the [-1, 1] box, with the exact log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u))."""
+        tanh-squashed Gaussian's in the [-1, 1] box, with the exact log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)).
+        The noise comes from `generator` when given (the Q-bias estimate's own), else from torch's global RNG."""
         mean, log_std = self(obs)
-        noise = torch.randn_like(mean)
+        if generator is None:
+            noise = torch.randn_like(mean)
+        else:
+            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         u = mean + log_std.exp() * noise
         log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi) - 2 * (math.log(2) - u - F.softplus(-2 * u))
         return torch.tanh(u), log_prob.sum(-1)
@@ -832,13 +862,13 @@ class TwinCritic(nn.Module):
         return self.net(torch.cat([obs, actions], dim=1))[..., 0]
 
     def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """min_k Q_k(s, a) as Critic-I computes it, moving no running statistic: in E with the running statistics,
-        in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
+        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
         x = torch.cat([obs, actions], dim=1)
         if letter == "T":
-            return self.net.with_batch_stats(x, self.critic_i_batch)[..., 0].min(0).values
+            return self.net.with_batch_stats(x, self.critic_i_batch)[..., 0]
         set_mode(self, "E")
-        return self.net(x)[..., 0].min(0).values
+        return self.net(x)[..., 0]
 
 
 class Batch(NamedTuple):
@@ -1006,33 +1036,62 @@ def update_actor(
 
 
 @torch.no_grad()
-def evaluate(
-    actor: Actor, qf: TwinCritic, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None
-) -> dict[str, float]:
-    """Deterministic episodes, every network in E mode; then the normalized Q bias over their (s, a), with Q as
-    Critic-I computes it. A stop signal ends the evaluation at the next episode's end."""
+def evaluate(actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None) -> dict[str, float]:
+    """Deterministic episodes, every network in E mode: their mean return. A stop signal ends the evaluation at the
+    next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
     set_mode(actor, "E")
-    episode_returns, all_obs, all_actions, all_g = [], [], [], []
+    episode_returns = []
     for _ in range(args.eval_episodes):
         obs, _ = env.reset()
-        rewards, done = [], False
+        ret, done = 0.0, False
         while not done:
             action = actor.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
-            all_obs.append(obs.ravel())
-            all_actions.append(action)  # in [-1, 1], as the critic sees actions
             obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action))
-            rewards.append(float(reward))
+            ret += float(reward)
             done = terminated or truncated
-        episode_returns.append(sum(rewards))
-        all_g.append(discounted_returns(rewards, args.gamma))
+        episode_returns.append(ret)
         if stop is not None and stop.received:
             break
-    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
-    if args.critic_modes[0] == "E" or qf.critic_i_batch is not None:  # in T, Critic-I must have run once
-        obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
-        actions = torch.as_tensor(np.asarray(all_actions), dtype=torch.float32, device=device)
-        metrics |= q_bias(qf.critic_i_q(obs, actions, args.critic_modes[0]).cpu().numpy(), np.concatenate(all_g))
-    return metrics
+    return {"eval/episodic_return": float(np.mean(episode_returns))}
+
+
+@torch.no_grad()
+def estimate_soft_q_bias(
+    actor: Actor, qf: TwinCritic, env: gym.Env, alpha: float, step: int, args: Args, device: torch.device, stop: StopSignals | None = None
+) -> dict[str, float]:
+    """REDQ's Q bias of the soft critic at an evaluation (see soft_returns, soft_q_bias): stochastic episodes on an env
+    of its own, the actor in E as in acting, until SOFT_Q_BIAS_STATES states; the bonus -alpha log pi with the current
+    alpha (as theirs); Q the mean over both critics (REDQ's) as Critic-I computes it (E: running statistics; T: the last
+    Critic-I batch's; the authors' callback always runs the critic in eval mode). The env's reset and the actions'
+    noise are seeded from (--seed, step): the estimate draws no training random number, and a resumed run (which
+    repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs. {} while Critic-I is T and
+    has not run yet; a stop signal ends it at the next episode's end (the evaluation is then discarded)."""
+    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
+        return {}
+    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
+    generator = torch.Generator(device).manual_seed(noise_seed)
+    set_mode(actor, "E")
+    all_obs, all_actions, all_g, n = [], [], [], 0
+    while n < SOFT_Q_BIAS_STATES:
+        obs, _ = env.reset(seed=env_seed if n == 0 else None)
+        rewards, log_pis, done = [], [], False
+        while not done:
+            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], generator)
+            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
+                all_obs.append(obs.ravel())
+                all_actions.append(action[0])  # in [-1, 1], as the critic sees actions
+            obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action[0].cpu().numpy()))
+            rewards.append(float(reward))
+            log_pis.append(log_pi)
+            done = terminated or truncated
+        bonuses = (-alpha * torch.cat(log_pis)).cpu().numpy()
+        all_g.append(soft_returns(rewards, bonuses, args.gamma)[:SOFT_Q_BIAS_CUTOFF])
+        n += len(all_g[-1])
+        if stop is not None and stop.received:
+            return {}
+    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
+    q = qf.critic_i_q(obs, torch.stack(all_actions), args.critic_modes[0]).mean(0)
+    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
 
 
 def compile_passes(passes, backend: str = "inductor"):
@@ -1099,6 +1158,7 @@ def main(args: Args) -> dict:
         args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
     )
 
+    bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
     actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
     qf = TwinCritic(env, args.critic_width, norm_config(args, args.critic_norm)).to(device)
     q_optimizer = make_optimizer(qf.parameters(), args, args.q_lr)
@@ -1166,7 +1226,9 @@ def main(args: Args) -> dict:
         and the resumed run evaluates again). A non-finite return marks the run diverged."""
         nonlocal eval_time
         t = time.time()
-        result = evaluate(actor, qf, eval_env, args, device, stop)
+        result = evaluate(actor, eval_env, args, device, stop)
+        if not stop.received:
+            result |= estimate_soft_q_bias(actor, qf, bias_env, alpha.item(), summary["steps"], args, device, stop)
         eval_time += (time.time() - t) if update_start else 0.0
         if stop.received:
             return False
@@ -1270,6 +1332,7 @@ def main(args: Args) -> dict:
             )
         env.close()
         eval_env.close()
+        bias_env.close()
         writer.close()
     summary["run_dir"] = run_dir
     return summary

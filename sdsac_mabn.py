@@ -78,7 +78,6 @@ ActorModes = Literal["TT", "TE", "ET", "EE"]
 CriticModes = Literal["TTT", "TTE", "TET", "TEE", "ETT", "ETE", "EET", "EEE"]
 NormKind = Literal["none", "bn", "brn", "ln"]
 FRAME_STACK = 4
-EVAL_Q_CHUNK = 512  # evaluation states whose Q bias is computed in one pass
 
 
 @dataclass
@@ -862,6 +861,32 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
     return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
 
 
+# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
+# get_mc_return_with_entropy_on_reset), which the authors' SAC and CrossQ runs log (-eval_qbias 1): stochastic
+# episodes from a reset, each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
+SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
+
+
+def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
+    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
+    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+    Q(s_t, a_t) holds no bonus for a_t itself. (The authors' JAX port instead pairs r_t with log pi(a_t|s_t) and drops
+    the last step's: one step's entropy more, which the soft target y = r + gamma (Q' - alpha log pi') does not add.)"""
+    extra = np.zeros(len(rewards))
+    for t in reversed(range(len(rewards) - n)):
+        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
+    return discounted_returns(rewards, gamma) + extra
+
+
+def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
+    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
+    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
 class Progress:
     """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
     the output is a file (SLURM logs). Each shows step/total, steps per second, the last episode's return and ETA."""
@@ -947,15 +972,15 @@ class TwinCritic(nn.Module):
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return self.net(features)
 
-    def critic_i_q(self, features: torch.Tensor, actions: torch.Tensor, letter: str, avg_q: bool) -> torch.Tensor:
-        """Qbar(s, a) as Critic-I computes it, moving no running statistic: in E with the running statistics,
-        in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+    def critic_i_q(self, features: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
+        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
+        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
         if letter == "T":
             q = self.net.with_batch_stats(features, self.critic_i_batch)
         else:
             set_mode(self, "E")
             q = self.net(features)
-        return twin_reduce(at_actions(q, actions), avg_q)
+        return at_actions(q, actions)
 
 
 def policy(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -1315,50 +1340,80 @@ def update_actor(
 
 @torch.no_grad()
 def evaluate(
-    encoder: Encoder, actor: Actor, qf: TwinCritic, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None
+    encoder: Encoder, actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None
 ) -> dict[str, float]:
-    """Greedy full-game episodes with raw rewards, every network in E mode; then the normalized Q bias over
-    every state of them, with Qbar(s, a) as Critic-I computes it (no running statistic moves). G is what
-    the critic learns to predict: discounted sign-clipped rewards up to the learner's episode end, a lost
-    life (episodic life) or the game's end. A stop signal ends the evaluation at the next episode's end."""
+    """Greedy full-game episodes with raw rewards, every network in E mode: their mean return. A stop signal ends the
+    evaluation at the next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
     set_mode(actor, "E")
-    with_q = args.critic_modes[0] == "E" or qf.critic_i_batch is not None  # in T, Critic-I must have run once
-    episode_returns, returns, q_values, pending = [], [], [], []
-
-    def flush() -> None:
-        """Q of the pending states, EVAL_Q_CHUNK at a time: no frame is kept, no encoder pass repeated."""
-        features, actions = (torch.cat(x) for x in zip(*pending, strict=True))
-        q_values.append(qf.critic_i_q(features, actions, args.critic_modes[0], args.avg_q))
-        pending.clear()
-
+    episode_returns = []
     for _ in range(args.eval_episodes):
-        obs, info = env.reset()
-        rewards, life_ends, lives, done = [], [], info["lives"], False
+        obs, _ = env.reset()
+        ret, done = 0.0, False
         while not done:
-            features = encoder(torch.as_tensor(obs, device=device)[None])
-            action = actor(features).argmax(-1)
-            if with_q:
-                pending.append((features, action))
-                if len(pending) == EVAL_Q_CHUNK:
-                    flush()
-            obs, reward, terminated, truncated, info = env.step(int(action.item()))
-            rewards.append(float(reward))
+            action = actor(encoder(torch.as_tensor(obs, device=device)[None])).argmax(-1)
+            obs, reward, terminated, truncated, _ = env.step(int(action.item()))
+            ret += float(reward)
             done = terminated or truncated
-            life_ends.append(done or info["lives"] < lives)
-            lives = info["lives"]
-        episode_returns.append(sum(rewards))
-        start = 0
-        for end in np.flatnonzero(life_ends) + 1:
-            returns.append(discounted_returns(list(np.sign(rewards[start:end])), args.gamma))
-            start = end
+        episode_returns.append(ret)
         if stop is not None and stop.received:
             break
-    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
-    if with_q:
-        if pending:
-            flush()
-        metrics |= q_bias(torch.cat(q_values).cpu().numpy(), np.concatenate(returns))
-    return metrics
+    return {"eval/episodic_return": float(np.mean(episode_returns))}
+
+
+@torch.no_grad()
+def estimate_soft_q_bias(
+    encoder: Encoder,
+    actor: Actor,
+    qf: TwinCritic,
+    env: gym.Env,
+    alpha: float,
+    step: int,
+    args: Args,
+    device: torch.device,
+    stop: StopSignals | None = None,
+) -> dict[str, float]:
+    """REDQ's Q bias of the soft critic at an evaluation (see soft_returns, soft_q_bias), against the soft return that
+    SD-SAC's critic learns. Its target R_t + gamma^n sum_a pi(a|s_{t+n}) (Qbar(s_{t+n}, a) - alpha log pi(a|s_{t+n}))
+    = R_t + gamma^n (E_pi Qbar(s_{t+n}, .) + alpha H(pi(.|s_{t+n}))), on episodes of the current policy, has the fixed
+    point Q(s_t, a_t) = E[sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1} gamma^(jn) alpha H(pi(.|s_{t+jn}))]: soft_returns
+    with the bonus alpha H(pi(.|s_k)) (exact, from pi's probabilities) added at every n-th state, none at s_t itself,
+    none past the episode's end (a window cut by a termination does not bootstrap; a truncation by ALE's frame cap,
+    which the target bootstraps, ends the return as REDQ's does). `env` is a training env: the learner's episodes (a
+    lost life ends one) and sign-clipped rewards, as the critic sees them; each estimate starts a new game.
+    Actions are sampled from pi in E, as in acting, with the current alpha (as theirs); Q is the mean of the twins
+    (REDQ's, whatever --avg-q) as Critic-I computes it (E: running statistics; T: the last Critic-I batch's). The
+    env's reset and the action draws are seeded from (--seed, step): the estimate draws no training random number,
+    and a resumed run (which repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs.
+    {} while Critic-I is T and has not run yet; a stop signal ends it at the next episode's end (the evaluation is
+    then discarded)."""
+    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
+        return {}
+    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
+    generator = torch.Generator(device).manual_seed(noise_seed)
+    set_mode(actor, "E")
+    env.set_wrapper_attr("game_over", True)  # EpisodicLife's reset then restarts the game, not the last one's next life
+    all_features, all_actions, all_g, n = [], [], [], 0
+    while n < SOFT_Q_BIAS_STATES:
+        obs, _ = env.reset(seed=env_seed if n == 0 else None)
+        rewards, entropies, done = [], [], False
+        while not done:
+            features = encoder(torch.as_tensor(obs, device=device)[None])
+            probs, _, entropy = policy(actor(features))
+            action = torch.multinomial(probs, 1, generator=generator)[:, 0]
+            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
+                all_features.append(features)
+                all_actions.append(action)
+            obs, reward, terminated, truncated, _ = env.step(int(action.item()))
+            rewards.append(float(reward))
+            entropies.append(entropy)
+            done = terminated or truncated
+        bonuses = (alpha * torch.cat(entropies)).cpu().numpy()
+        all_g.append(soft_returns(rewards, bonuses, args.gamma, args.n_step)[:SOFT_Q_BIAS_CUTOFF])
+        n += len(all_g[-1])
+        if stop is not None and stop.received:
+            return {}
+    q = qf.critic_i_q(torch.cat(all_features), torch.cat(all_actions), args.critic_modes[0]).mean(0)
+    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
 
 
 def compile_passes(passes, backend: str = "inductor"):
@@ -1432,6 +1487,8 @@ def main(args: Args) -> dict:
         args.eval_episodes,
     )
     eval_env.reset(seed=args.seed + 10_000)
+    # the Q-bias estimate's episodes: the learner's (a training env), reseeded at each evaluation
+    bias_env = make_env(args.env_id, args.seed + 20_000, True, args.max_episode_frames)
     obs_shape, n_actions = env.observation_space.shape, int(env.action_space.n)
 
     encoder = Encoder(obs_shape).to(device)
@@ -1500,7 +1557,9 @@ def main(args: Args) -> dict:
         and the resumed run evaluates again)."""
         nonlocal eval_time
         t = time.time()
-        result = evaluate(encoder, actor, qf, eval_env, args, device, stop)
+        result = evaluate(encoder, actor, eval_env, args, device, stop)
+        if not stop.received:
+            result |= estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha.item(), summary["steps"], args, device, stop)
         eval_time += (time.time() - t) if update_start else 0.0
         if stop.received:
             return False
@@ -1611,6 +1670,7 @@ def main(args: Args) -> dict:
             )
         env.close()
         eval_env.close()
+        bias_env.close()
         writer.close()
     summary["run_dir"] = run_dir
     return summary

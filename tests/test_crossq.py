@@ -362,44 +362,26 @@ class StepLog(gym.Wrapper):
         return next_obs, reward, terminated, truncated, info
 
 
-@pytest.mark.parametrize("letter", ["E", "T"])
-def test_evaluation_q_bias_by_hand(letter):
-    # bugs caught: the critic fed the env's units in the Q bias, or the env fed the policy's [-1, 1]; Critic-I T's
-    # Q with the evaluation states' own batch statistics or the running ones (not Critic-I's last batch); a running
-    # statistic moved by evaluation; a Q bias logged in T before any Critic-I pass
+def test_evaluation_acts_deterministically_in_env_units_and_moves_nothing():
+    # bugs caught: the env fed the policy's [-1, 1] action instead of its own units; a stochastic evaluation action
+    # or one from the running statistics' opposite (a T pass on one state); a running statistic moved by evaluation;
+    # a return summed over the wrong steps. (The Q bias is REDQ's estimate, tested with CrossQ's units in test_q_bias.py)
     env = StepLog(gym.make("Pendulum-v1", max_episode_steps=6))  # actions in [-2, 2]
     env.reset(seed=0)
-    args = cq.Args(
-        actor_norm="bn", critic_norm="bn", actor_hidden=(8,), critic_width=8, critic_modes=letter + "TT", eval_episodes=2, gamma=0.8
-    )
+    args = cq.Args(actor_norm="bn", critic_norm="bn", actor_hidden=(8,), critic_width=8, eval_episodes=2)
     torch.manual_seed(0)
     actor = cq.Actor(env, args.actor_hidden, cq.norm_config(args, "bn"))
-    qf = cq.TwinCritic(env, args.critic_width, cq.norm_config(args, "bn"))
     perturb_running_stats(actor)
-    perturb_running_stats(qf, seed=10)
     with torch.no_grad():
         actor.net.net[-1].bias[0, 0, 0] = 1.5  # tanh(mean) far from 0, so that units matter
-    qf.critic_i_batch = torch.randn(16, 4) * 2 + 1  # Critic-I's last batch
-    before = {k: v.clone() for k, v in (actor.state_dict() | qf.state_dict()).items()}
-    result = cq.evaluate(actor, qf, env, args, torch.device("cpu"))
-    assert all(torch.equal(v, (actor.state_dict() | qf.state_dict())[k]) for k, v in before.items())
-
+    before = {k: v.clone() for k, v in actor.state_dict().items()}
+    result = cq.evaluate(actor, env, args, torch.device("cpu"))
+    assert all(torch.equal(v, actor.state_dict()[k]) for k, v in before.items())
+    assert len(env.steps) == 12 and result.keys() == {"eval/episodic_return"}
     obs = torch.as_tensor(np.array([s["obs"] for s in env.steps]), dtype=torch.float32)
-    env_actions = np.array([s["action"] for s in env.steps])
-    assert len(env.steps) == 12 and np.abs(env_actions).max() > 1.1  # the env got its own units
-    x = torch.cat([obs, torch.as_tensor(env_actions / 2, dtype=torch.float32)], 1)  # [-2, 2] -> [-1, 1]
-    if letter == "T":
-        q = by_hand(qf.net, torch.cat([qf.critic_i_batch, x]), "T", running_stats(qf), slice(0, 16))[0][:, 16:, 0]
-    else:
-        q = by_hand(qf.net, x, "E", running_stats(qf))[0][..., 0]
-    rewards = np.array([s["reward"] for s in env.steps]).reshape(2, 6)
-    returns = np.array([[sum(0.8**k * r for k, r in enumerate(ep[t:])) for t in range(6)] for ep in rewards]).ravel()
-    bias = (torch.minimum(q[0], q[1]).detach().numpy() - returns) / (abs(returns.mean()) + 1e-3)
-    assert result["diagnostics/q_bias_mean"] == pytest.approx(bias.mean(), rel=1e-4, abs=1e-5)
-    assert result["diagnostics/q_bias_std"] == pytest.approx(bias.std(), rel=1e-4, abs=1e-5)
-    if letter == "T":
-        qf.critic_i_batch = None
-        assert "diagnostics/q_bias_mean" not in cq.evaluate(actor, qf, env, args, torch.device("cpu"))
+    mean = by_hand(actor.net, obs, "E", running_stats(actor))[0][0, :, :1]
+    np.testing.assert_allclose(np.array([s["action"] for s in env.steps]), 2 * torch.tanh(mean).detach().numpy(), rtol=1e-5)
+    assert result["eval/episodic_return"] == pytest.approx(sum(s["reward"] for s in env.steps) / 2, rel=1e-6)
 
 
 # ---- the training loop ----
@@ -434,9 +416,9 @@ def test_training_loop_storage_scaling_acting_and_policy_delay(tmp_path, monkeyp
             super().add(obs, action, reward, next_obs, terminated)
 
     class RecordingActor(cq.Actor):
-        def sample(self, obs):
-            if len(obs) > 1:
-                return super().sample(obs)
+        def sample(self, obs, generator=None):
+            if len(obs) > 1 or generator is not None:  # an update, or the Q-bias estimate (tested in test_q_bias.py)
+                return super().sample(obs, generator)
             before = [b.clone() for b in self.buffers()]
             result = super().sample(obs)
             acting.append((self.training, all(torch.equal(a, b) for a, b in zip(before, self.buffers(), strict=True))))

@@ -148,9 +148,10 @@ class RecordSteps(gym.Wrapper):
 @pytest.mark.parametrize("name", ["ddpg", "sac"])
 @pytest.mark.parametrize("critic_i", ["T", "E"])
 def test_acting_and_evaluation_leave_running_stats_alone(name, critic_i):
-    # bugs caught: an evaluation (or its Q-bias pass) that moves running statistics; with Critic-I in T, a Q bias
+    # bugs caught: an evaluation (or DDPG's Q-bias pass) that moves running statistics; with Critic-I in T, a Q bias
     # computed with the evaluation states' own batch statistics or with the running ones; with Critic-I in E, a Q
-    # bias in T; returns that cross an episode's end; a bias over only some of the evaluation states
+    # bias in T; returns that cross an episode's end; a bias over only some of the evaluation states. (SAC's
+    # evaluation logs only its return: its Q bias is REDQ's estimate, tested in test_q_bias.py)
     from test_sac_terms import mlp_by_hand
 
     m = MODULES[name]
@@ -161,10 +162,13 @@ def test_acting_and_evaluation_leave_running_stats_alone(name, critic_i):
     one_update(name, args, nets, random_batch(m, act_dim=1))  # a real Critic-I pass (in T the Q bias needs its batch)
     actor, qf = nets["actor"], nets["qf"]
     before = snapshot(actor) | snapshot(qf)
-    result = m.evaluate(actor, qf, env, args, torch.device("cpu"))
+    result = m.evaluate(actor, qf, env, args, torch.device("cpu")) if name == "ddpg" else m.evaluate(actor, env, args, torch.device("cpu"))
     after = snapshot(actor) | snapshot(qf)
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert math.isfinite(result["eval/episodic_return"]) and env.episode_ends == [20, 40]
+    if name == "sac":
+        assert result.keys() == {"eval/episodic_return"}
+        return
     # the Q bias by hand: Q as Critic-I computes it, in T the T pass on [Critic-I's last batch; evaluation (s, a)]
     # normalized with the statistics of Critic-I's rows only, in E with the running statistics
     obs, actions, rewards = (np.array(column) for column in zip(*env.steps, strict=True))
@@ -176,7 +180,7 @@ def test_acting_and_evaluation_leave_running_stats_alone(name, critic_i):
             q = mlp_by_hand(qf.net, torch.cat([reference, x]), "T", reference_rows=len(reference))[:, len(reference) :, 0]
         else:
             q = mlp_by_hand(qf.net, x, "E")[..., 0]
-    q = q.min(0).values.numpy()  # min over the twins (DDPG's one critic: itself)
+    q = q.min(0).values.numpy()  # DDPG's one critic: itself
     returns, start = np.zeros(len(rewards)), 0
     for end in env.episode_ends:
         g = 0.0

@@ -231,14 +231,14 @@ class Recorder(gym.Wrapper):
 
 
 def record_envs(monkeypatch, log: list, sigterm_in_eval_at: int | None = None) -> None:
-    """main's first make_env is the training env, its second the evaluation env: wrap both in Recorders (which see
-    neither make_env's seeding reset)."""
+    """main's first make_env is the training env, its second the evaluation env, its third the Q-bias estimate's: wrap
+    them in Recorders (which see no make_env's seeding reset)."""
     made = []
 
     def make_env(*a, **kw):
         made.append(None)
-        train = len(made) == 1
-        return Recorder(MAKE_ENV(*a, **kw), log, "train" if train else "eval", None if train else sigterm_in_eval_at)
+        tag = ["train", "eval", "bias"][len(made) - 1]
+        return Recorder(MAKE_ENV(*a, **kw), log, tag, sigterm_in_eval_at if tag == "eval" else None)
 
     monkeypatch.setattr(sac, "make_env", make_env)
 
@@ -257,9 +257,9 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
             super().add(obs, action, reward, next_obs, terminated)
 
     class RecordingActor(sac.Actor):
-        def sample(self, obs):
-            if len(obs) > 1:  # an update, not acting
-                return super().sample(obs)
+        def sample(self, obs, generator=None):
+            if len(obs) > 1 or generator is not None:  # an update or the Q-bias estimate (test_q_bias.py), not acting
+                return super().sample(obs, generator)
             before = [b.clone() for b in self.buffers()]
             out = super().sample(obs)
             acted.append(not self.training and all(torch.equal(a, b) for a, b in zip(before, self.buffers(), strict=True)))
@@ -292,7 +292,8 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     # bugs caught: evaluate not stopping on the signal (all episodes run) or stopping mid-episode; an interrupted
     # evaluation logged as if complete; eval_due not saved in the checkpoint; a resumed run that does not evaluate
     # first (the step's evaluation lost); the run not ending interrupted; the autotuned temperature starting at
-    # --alpha instead of CleanRL's alpha = 1
+    # --alpha instead of CleanRL's alpha = 1; the Q-bias estimate run after the signal, or not run by the repeated
+    # evaluation
     monkeypatch.chdir(tmp_path)
     log = []
     record_envs(monkeypatch, log, sigterm_in_eval_at=3)  # during the first evaluation's first episode (10 steps)
@@ -301,6 +302,7 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     assert summary["status"] == "interrupted" and summary["steps"] == 20
     evaluation = [entry[1] for entry in log if entry[0] == "eval"]
     assert evaluation == ["reset"] + ["step"] * 10  # the episode under way finished, no other began
+    assert not [entry for entry in log if entry[0] == "bias"]  # the estimate skipped: its evaluation is discarded
     run_dir = only_run_dir(tmp_path)
     ckpt = torch.load(run_dir / "checkpoints" / "step_20.pt", weights_only=False)
     assert ckpt["loop"]["eval_due"] is True
@@ -313,6 +315,7 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     assert summary["status"] == "completed" and summary["steps"] == 40
     first_train_step = next(i for i, entry in enumerate(log) if entry[:2] == ("train", "step"))
     assert [entry[1] for entry in log[:first_train_step] if entry[0] == "eval"] == (["reset"] + ["step"] * 10) * 3
+    assert [entry[1] for entry in log[:first_train_step] if entry[0] == "bias"][:2] == ["reset", "step"]
     tags = scalar_tags(run_dir)
     assert [s for s, _ in tags["eval/episodic_return"]] == [19, 39]  # the cut evaluation, at its own step, then the last
     assert [s for s, _ in tags["diagnostics/q_bias_mean"]] == [19, 39]

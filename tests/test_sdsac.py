@@ -548,68 +548,123 @@ class ScriptedGame:
 EVAL_EPISODES = [([0.0, 3.0, 0.0, -2.0, 0.0, 5.0, 1.0], {3, 5}, "terminated"), ([1.0, 0.0, 0.0, -1.0, 0.0], {1}, "truncated")]
 
 
-def returns_by_hand(log: list, gamma: float) -> np.ndarray:
-    """The critic's target quantity at every evaluation state: sign-clipped rewards discounted up to the next lost
-    life or the game's end (episodic life makes both an end for the learner)."""
-    ends, lives = [], 3
-    for _, _, _, lives_after, done in log:
-        ends.append(done or lives_after < lives)
-        lives = 3 if done else lives_after
-    g, out = 0.0, []
-    for (_, _, reward, _, _), end in zip(reversed(log), reversed(ends), strict=True):
-        g = np.sign(reward) + gamma * (0.0 if end else g)
-        out.append(g)
-    return np.array(out[::-1])
+class LearnerEpisodes(gym.Env):
+    """A training env stand-in for the Q-bias estimate: episodes of the given lengths (the learner's: a lost life ends
+    one), stacks of 4 random 36x36 frames, scripted rewards (already sign-clipped, as the training env gives them);
+    the last episode truncated, the others terminated. Logs each reset's seed and what it shows and receives."""
+
+    observation_space = gym.spaces.Box(0, 255, OBS_SHAPE, np.uint8)
+    action_space = gym.spaces.Discrete(N_ACTIONS)
+
+    def __init__(self, lengths: list[int], on_step=None):
+        self.rng, self.on_step = np.random.default_rng(3), on_step
+        self.rewards = [self.rng.choice([-1.0, 0.0, 1.0], size=n) for n in lengths]
+        self.seeds, self.log = [], []
+
+    def reset(self, seed=None, options=None):
+        self.seeds.append(seed)
+        self.e, self.t = len(self.seeds) - 1, 0
+        self.obs = self.rng.integers(0, 256, OBS_SHAPE, dtype=np.uint8)
+        return self.obs.copy(), {}
+
+    def step(self, action):
+        if self.on_step:
+            self.on_step(len(self.log) + 1)
+        self.log.append((self.e, self.obs.copy(), int(action)))
+        reward = self.rewards[self.e][self.t]
+        self.t += 1
+        self.obs = np.concatenate([self.obs[1:], self.rng.integers(0, 256, (1, *OBS_SHAPE[1:]), dtype=np.uint8)])
+        end, last = self.t == len(self.rewards[self.e]), self.e == len(self.rewards) - 1
+        return self.obs.copy(), reward, end and not last, end and last, {}
+
+
+EPISODES = [5, 1, 7, 4]  # 6 states wanted, 4 per episode: 4 + 1 + 4 >= 6 after three episodes; the fourth never starts
 
 
 @pytest.mark.parametrize("critic_modes, avg_q", [("TTT", True), ("ETT", True), ("ETT", False)])
-def test_evaluation_q_bias_over_every_state_with_critic_is_q(critic_modes, avg_q, monkeypatch):
-    # bugs caught: Critic-I T's Q from the running statistics (or from the evaluation states' own batch statistics)
-    # instead of the last Critic-I batch's; critic_i_batch without the mixed-in rows; states left out (or a chunk
-    # lost at EVAL_Q_CHUNK boundaries, or the last partial chunk not flushed); G not ended at a lost life, or from
-    # raw rather than sign-clipped rewards; min instead of the mean over the twins with --avg-q; evaluation moving
-    # a running statistic (Critic-I's pass in T on the evaluation states)
-    monkeypatch.setattr(sd, "EVAL_Q_CHUNK", 5)  # 12 states: two full chunks and a partial one
+def test_soft_q_bias_estimate_on_hand_made_episodes(critic_modes, avg_q, monkeypatch):
+    # bugs caught: the bonus -alpha H (the entropy's sign) or alpha log pi of the sampled action instead of pi's exact
+    # entropy; a bonus at every state instead of at every n-th (the n-step target's bootstrap states); the bonus of s_t
+    # itself in G_t; the cutoff off by one, or episodes counted by length rather than by the states they give; actions
+    # drawn from torch's global RNG, or taken greedily; Qbar the min of the twins with --no-avg-q (REDQ's mean);
+    # Critic-I T's Q from the running statistics (or the estimate's own batch statistics) instead of the last Critic-I
+    # batch's (its mixed-in rows included); the game not restarted; the estimate moving a running statistic
+    monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 6)
+    monkeypatch.setattr(sd, "SOFT_Q_BIAS_CUTOFF", 4)
     mixed = 3 if critic_modes[0] == "T" else 0
-    args = tiny_args(critic_modes=critic_modes, critic_i_mix_ratio=mixed, avg_q=avg_q, gamma=GAMMA, eval_episodes=2)
+    args = tiny_args(critic_modes=critic_modes, critic_i_mix_ratio=mixed, avg_q=avg_q, gamma=GAMMA, n_step=3)
     encoder, _, actor, qf, _ = perturbed_agent(args)
     data, mix = loss_batch(), tiny_batch(seed=2, n=mixed) if mixed else None
     sd.update_actor(
         data, mix, encoder, actor, qf, torch.tensor(0.0), torch.tensor(ALPHA), torch.optim.SGD(actor.parameters(), lr=LR), None, 0.0, args
     )
     before = snapshot(encoder, actor, qf)
-    env = ScriptedGame(EVAL_EPISODES)
-    metrics = sd.evaluate(encoder, actor, qf, env, args, torch.device("cpu"))
-    assert same(before, snapshot(encoder, actor, qf))
-    assert len(env.log) == 12 and env.resets == 2
-    assert metrics["eval/episodic_return"] == pytest.approx((7.0 + 0.0) / 2)  # raw rewards, full games
+    env = LearnerEpisodes(EPISODES)
+    rng_before = torch.get_rng_state()
+    metrics = sd.estimate_soft_q_bias(encoder, actor, qf, env, ALPHA, 77, args, torch.device("cpu"))
+    assert torch.equal(torch.get_rng_state(), rng_before) and same(before, snapshot(encoder, actor, qf))
+    assert env.game_over is True  # set_wrapper_attr reached the env: EpisodicLife would restart the game
+    assert len(env.seeds) == 3 and isinstance(env.seeds[0], int) and env.seeds[1:] == [None, None]
+    assert len(env.log) == sum(EPISODES[:3])  # every played episode to its end
     with torch.no_grad():
-        states = torch.as_tensor(np.stack([entry[0] for entry in env.log]))
-        actions = torch.tensor([entry[1] for entry in env.log])
+        states = torch.as_tensor(np.stack([obs for _, obs, _ in env.log]))
+        actions = torch.tensor([a for _, _, a in env.log])
         features = encoder_by_hand(encoder, states)
+        log_probs = F.log_softmax(mlp_by_hand(actor.net, features, "E")[0], -1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1).double().numpy()
+        assert len(set(actions.tolist())) > 1  # sampled, not greedy
         if critic_modes[0] == "T":  # normalized with the last Critic-I batch's statistics (its mixed rows included)
             reference = encoder_by_hand(encoder, torch.cat([data.obs, mix.obs]))
             q = mlp_by_hand(qf.net, torch.cat([reference, features]), "T", reference_rows=len(reference))[:, len(reference) :]
         else:
             q = mlp_by_hand(qf.net, features, "E")
-        q = q[:, torch.arange(len(actions)), actions]
-        q = ((q[0] + q[1]) / 2 if avg_q else torch.minimum(q[0], q[1])).numpy()
-    g = returns_by_hand(env.log, GAMMA)
-    bias = (q - g) / (abs(g.mean()) + 1e-3)
-    assert metrics["diagnostics/q_bias_mean"] == pytest.approx(bias.mean(), rel=1e-4, abs=1e-5)
-    assert metrics["diagnostics/q_bias_std"] == pytest.approx(bias.std(), rel=1e-4, abs=1e-5)
+        q = q[:, torch.arange(len(actions)), actions].mean(0).numpy()
+    kept, returns, start = [], [], 0
+    for e, n in enumerate(EPISODES[:3]):
+        r, h = env.rewards[e], ALPHA * entropy[start : start + n]
+        for t in range(min(n, 4)):  # G_t: rewards to the episode's end, alpha H at s_{t+3}, s_{t+6}, ... within it
+            returns.append(sum(GAMMA ** (k - t) * r[k] for k in range(t, n)) + sum(GAMMA**k * h[t + k] for k in (3, 6) if t + k < n))
+            kept.append(start + t)
+        start += n
+    returns = np.array(returns)
+    bias = (q[kept] - returns) / np.maximum(np.abs(returns), 10.0)
+    assert metrics["diagnostics/q_bias_mean"] == pytest.approx(bias.mean(), rel=1e-4, abs=1e-6)
+    assert metrics["diagnostics/q_bias_std"] == pytest.approx(bias.std(), rel=1e-4, abs=1e-6)
 
 
-def test_evaluation_stops_at_the_episode_end_and_logs_no_q_bias_before_critic_i_ran():
+def test_soft_q_bias_estimate_restarts_the_game_and_repeats_itself_on_breakout(monkeypatch):
+    # bugs caught: the estimate continuing the last estimate's game (EpisodicLife's reset after a lost life goes on
+    # with the game): a resumed run, which repeats a cut evaluation, would then get other numbers; noise or resets not
+    # seeded from (seed, step)
+    monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 12)
+    monkeypatch.setattr(sd, "SOFT_Q_BIAS_CUTOFF", 6)
+    args = tiny_args(env_id="ALE/Breakout-v5", critic_modes="ETT", max_episode_frames=400)
+    env = sd.make_env(args.env_id, 0, True, args.max_episode_frames)
+    torch.manual_seed(0)
+    encoder = sd.Encoder(env.observation_space.shape)
+    actor = sd.Actor(encoder.out_dim, env.action_space.n, args.actor_hidden, sd.norm_config(args, args.actor_norm))
+    qf = sd.TwinCritic(encoder.out_dim, env.action_space.n, args.critic_hidden, sd.norm_config(args, args.critic_norm))
+    estimates = [sd.estimate_soft_q_bias(encoder, actor, qf, env, ALPHA, step, args, torch.device("cpu")) for step in (10, 10, 11)]
+    env.close()
+    assert estimates[0] == estimates[1] and estimates[2] != estimates[0]
+
+
+def test_evaluation_stops_at_the_episode_end_and_no_q_bias_before_critic_i_ran():
     # bugs caught: a stop signal ignored (every episode played) or obeyed mid-episode; a Q bias from a T-mode
-    # Critic-I that never ran (no batch statistics exist yet)
+    # Critic-I that never ran (no batch statistics exist yet); the estimate going on past a stop signal
     args = tiny_args(critic_modes="TTT", eval_episodes=2)
     encoder, _, actor, qf, *_ = tiny_agent(args)
     stop = SimpleNamespace(received=None)
     env = ScriptedGame(EVAL_EPISODES, on_step=lambda step: setattr(stop, "received", "SIGTERM") if step == 2 else None)
-    metrics = sd.evaluate(encoder, actor, qf, env, args, torch.device("cpu"), stop)
+    metrics = sd.evaluate(encoder, actor, env, args, torch.device("cpu"), stop)
     assert env.resets == 1 and len(env.log) == 7 and env.log[-1][-1]  # the first game played to its end, no other
     assert metrics == {"eval/episodic_return": 7.0}
+    assert sd.estimate_soft_q_bias(encoder, actor, qf, LearnerEpisodes(EPISODES), ALPHA, 1, args, torch.device("cpu")) == {}
+    qf.critic_i_batch = torch.zeros(BATCH, encoder.out_dim)
+    stop.received = None
+    env = LearnerEpisodes([3] * 400, on_step=lambda step: setattr(stop, "received", "SIGTERM") if step == 2 else None)
+    assert sd.estimate_soft_q_bias(encoder, actor, qf, env, ALPHA, 1, args, torch.device("cpu"), stop) == {}
+    assert len(env.log) == 3  # the episode under way finished, no other began
 
 
 class Recorder(gym.Wrapper):
@@ -635,10 +690,14 @@ class Recorder(gym.Wrapper):
 
 
 def record_envs(monkeypatch, log: list, sigterm_in_eval_at: int | None = None) -> None:
-    """Wrap main's training and evaluation envs (the real ones) in Recorders."""
+    """Wrap main's training, evaluation and Q-bias envs (the real ones) in Recorders."""
+
+    made = []
 
     def make_env(env_id, seed, train, *a, **kw):
-        return Recorder(MAKE_ENV(env_id, seed, train, *a, **kw), log, "train" if train else "eval", None if train else sigterm_in_eval_at)
+        made.append(None)
+        tag = ["train", "eval", "bias"][len(made) - 1]  # main's order; the Q-bias estimate's env is a training env too
+        return Recorder(MAKE_ENV(env_id, seed, train, *a, **kw), log, tag, sigterm_in_eval_at if tag == "eval" else None)
 
     monkeypatch.setattr(sd, "make_env", make_env)
 
@@ -657,6 +716,7 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
     # reset; acting without set_mode(actor, "E") (the actor is left in Actor-I's T: a batch of one) or in a mode
     # that moves running statistics
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 40)  # a short Q-bias estimate (tested on its own above)
     log, stored, acted, buffers = [], [], [], []
     record_envs(monkeypatch, log)
 
@@ -725,6 +785,7 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
     # passed through; --target-norm-stats not passed through; a target update before the critic and actor updates;
     # an optimizer on another flag's learning rate (alpha's Adam on --q-lr)
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 40)  # a short Q-bias estimate (tested on its own above)
     events, nets = [], {}
     real = {name: getattr(sd, name) for name in ("update_critic", "update_actor", "update_target")}
 
@@ -760,6 +821,7 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     # evaluation logged as if complete; eval_due not saved in the checkpoint; a resumed run that does not evaluate
     # first (the step's evaluation lost); the run not ending interrupted
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 40)  # a short Q-bias estimate (tested on its own above)
     log = []
     record_envs(monkeypatch, log, sigterm_in_eval_at=3)  # in the first evaluation's first episode
     args = tiny_args(**LOOP_ARGS | dict(total_timesteps=40, learning_starts=20, eval_freq=20, eval_episodes=2, checkpoint_freq=1000))
