@@ -53,6 +53,13 @@ def test_soft_q_bias_normalizes_each_state_by_max_abs_g_and_10():
     assert got == pytest.approx({"diagnostics/q_bias_mean": bias.mean(), "diagnostics/q_bias_std": bias.std()}, rel=1e-12)
 
 
+def test_the_estimate_takes_the_authors_numbers_of_states():
+    # bug caught: numbers of states other than the authors' callback's, n_mc_eval=1000 and n_mc_cutoff=350 (the
+    # tests below shrink both, so no other test would notice)
+    for m in (sac, cq, load_script("sdsac_mabn.py")):
+        assert (m.SOFT_Q_BIAS_STATES, m.SOFT_Q_BIAS_CUTOFF) == (1000, 350)
+
+
 class HandMadeEpisodes(gym.Env):
     """Episodes of the given lengths with observations and rewards from a table (rewards large enough that returns fall
     on both sides of REDQ's normalizer floor 10); the last one truncated, the others terminated. Logs each reset's seed
