@@ -901,13 +901,17 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
 
 
-def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1) -> np.ndarray:
+def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
     """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
     the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
     b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
     it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
-    Q(s_t, a_t) holds no bonus for a_t itself. (The authors' JAX port instead pairs r_t with log pi(a_t|s_t) and drops
-    the last step's: one step's entropy more, which the soft target y = r + gamma (Q' - alpha log pi') does not add.)"""
+    Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
+    actor_critic_evaluation_callback.py, which made the paper's SAC and CrossQ Q-bias curves), G_t = sum_{k>=t}
+    gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more than the soft
+    target y = r + gamma (Q' - alpha log pi') holds."""
+    if same_step:
+        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
     extra = np.zeros(len(rewards))
     for t in reversed(range(len(rewards) - n)):
         extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])

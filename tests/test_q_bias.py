@@ -44,6 +44,20 @@ def test_soft_returns_are_the_sums_a_soft_critic_regresses_on():
     assert g[-1] == rewards[-1]
 
 
+def test_same_step_returns_are_the_authors_port():
+    # bugs caught: the authors' pairing (same_step) with a_{t+1}'s bonus (REDQ's) instead of a_t's own; the last
+    # step's bonus kept (their port appends a 0 in its place); the bonus discounted once more than its reward
+    rng = np.random.default_rng(1)
+    rewards, bonuses = rng.normal(size=6), rng.normal(size=6) + 1.0
+    T = len(rewards)
+    b = list(bonuses[:-1]) + [0.0]
+    want = [sum(GAMMA ** (k - t) * (rewards[k] + b[k]) for k in range(t, T)) for t in range(T)]
+    np.testing.assert_allclose(sac.soft_returns(list(rewards), list(bonuses), GAMMA, same_step=True), want, rtol=1e-12)
+    # it differs from REDQ's by a_t's own bonus at each state but the last ones
+    redq = sac.soft_returns(list(rewards), list(bonuses), GAMMA)
+    assert not np.allclose(redq, want)
+
+
 def test_soft_q_bias_normalizes_each_state_by_max_abs_g_and_10():
     # bugs caught: REDQ's per-state normalizer max(|G|, 10) replaced by cal_est_bias's |mean G| + 1e-3, by |G| unclipped,
     # by max(G, 10) (no abs: a return of -20 divided by 10), or clipped at another floor; the std of another quantity
@@ -117,7 +131,7 @@ def nets(m, critic_i: str, seed: int = 0):
 def test_estimate_on_hand_made_episodes(name, critic_i, monkeypatch):
     # bugs caught: the cutoff off by one (a state too many or too few per episode); episodes counted by their length
     # rather than the states they give (the third never played); an episode's return cut at the cutoff instead of
-    # summed to its end; the bonus +alpha log pi (the entropy's sign); a stale or fixed alpha; the min of the twins
+    # summed to its end; the bonus +alpha log pi (the entropy's sign); REDQ's pairing instead of the authors'; a stale or fixed alpha; the min of the twins
     # instead of their mean; Critic-I T's Q from the running statistics, Critic-I E's from batch statistics; the env
     # fed the critic's [-1, 1] actions (CrossQ) or the critic fed the env's; the first reset unseeded, or every reset
     # reseeded (each episode then the same)
@@ -149,7 +163,9 @@ def test_estimate_on_hand_made_episodes(name, critic_i, monkeypatch):
     for e, n in enumerate(played):
         bonuses = -ALPHA * log_pis[start : start + n].numpy().astype(np.float64)
         for t in range(min(n, 4)):
-            returns.append(soft_return_by_hand(env.rewards[e], bonuses, GAMMA, 1, t))
+            # the authors' port: G_t = sum_k gamma^(k-t) (r_k + b_k), the episode's last bonus dropped
+            b = list(bonuses[:-1]) + [0.0]
+            returns.append(sum(GAMMA ** (k - t) * (env.rewards[e][k] + b[k]) for k in range(t, n)))
             states.append(env.obs[e][t])
             acts.append(actions[start + t])
         start += n
@@ -211,9 +227,9 @@ def test_a_sac_run_with_the_estimate_trains_as_one_without_it(tmp_path, monkeypa
     args = sac.Args(env_id="QBiasPendulum-v0", total_timesteps=60, learning_starts=20, batch_size=8, actor_hidden=(8,), critic_hidden=(8,))
     args = dataclasses.replace(args, eval_freq=20, eval_episodes=1, log_freq=10, checkpoint_freq=0, cuda=False)
     runs = []
-    for estimate in (sac.estimate_soft_q_bias, lambda *a, **kw: {}):
-        monkeypatch.setattr(sac, "estimate_soft_q_bias", estimate)
-        runs.append(scalar_tags(tmp_path / sac.main(args)["run_dir"]))
+    for name, estimate in (("with", sac.estimate_soft_q_bias), ("without", lambda *a, **kw: {})):
+        monkeypatch.setattr(sac, "estimate_soft_q_bias", estimate)  # (two run names: both runs may start in one second)
+        runs.append(scalar_tags(tmp_path / sac.main(dataclasses.replace(args, exp_name=name))["run_dir"]))
     with_it, without = runs
     assert [s for s, _ in with_it["diagnostics/q_bias_mean"]] == [19, 39, 59] and "diagnostics/q_bias_mean" not in without
     trained = {k: v for k, v in with_it.items() if not k.startswith(("diagnostics/q_bias", "charts/SPS"))}
