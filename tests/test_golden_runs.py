@@ -1,0 +1,90 @@
+"""A seeded short CPU run of each script, its every logged loss and diagnostic at every log step and its final
+evaluation, against the values recorded in tests/golden_runs.json before the readability redesign (issue 19): a
+reordering, renaming or refactoring of a script must not change one number a run produces.
+
+Record (only when a change is meant to change the numbers, and say so in the commit):
+    python tests/test_golden_runs.py --record
+On the CPU kind that recorded them (torch's CPU capability and version, stored beside the values) the values must be
+identical. Another CPU kind rounds some matmuls differently (another SIMD path), so there they must agree to 1e-4
+relative: a moved or dropped term changes them by far more within these few hundred updates."""
+
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from conftest import ROOT, load_script, scalar_tags  # noqa: E402
+
+GOLDEN = Path(__file__).resolve().parent / "golden_runs.json"
+COMMON = {"seed": 3, "cuda": False, "checkpoint_freq": 0, "eval_episodes": 1, "log_freq": 10, "torch_deterministic": True}
+# a run per script (two for SAC: CleanRL's and the paper's --crossq-style), each passing every update step in a few
+# hundred steps; evaluation only at the end (eval_freq = total_timesteps)
+RUNS = {
+    "ddpg": ("ddpg_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16, 16), "critic_hidden": (16, 16), "critic_modes": "ETT", "critic_i_mix_ratio": 0}),
+    "ddpg-TTT-mix": ("ddpg_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16,), "critic_hidden": (16,), "critic_modes": "TTT", "critic_i_mix_ratio": 2, "norm_position": "before-linear"}),
+    "sac": ("sac_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16, 16), "critic_hidden": (16, 16)}),
+    "sac-crossq-style": ("sac_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16,), "critic_hidden": (16,), "crossq_style": True, "norm_position": "before-linear", "adam_beta1": 0.5, "log_std_bounds": (-20.0, 2.0), "log_std_clip": True, "log_prob": "sbx", "policy_frequency": 1}),
+    "crossq": ("crossq_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16, 16), "critic_width": 16, "brn_warmup_steps": 60}),
+    "drqv2": ("drqv2_mabn.py", {"env_id": "cartpole_swingup", "total_timesteps": 240, "learning_starts": 80, "batch_size": 8, "feature_dim": 6, "actor_hidden": (8, 8), "critic_hidden": (8, 8), "buffer_size": 1000}),
+    "sdsac": ("sdsac_mabn.py", {"env_id": "ALE/Breakout-v5", "total_timesteps": 240, "learning_starts": 80, "batch_size": 8, "actor_hidden": (8,), "critic_hidden": (8,), "update_frequency": 2, "max_episode_frames": 160, "buffer_size": 1000}),
+}  # fmt: skip
+
+
+def machine() -> dict[str, str]:
+    return {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__}
+
+
+def run_values(name: str, directory: Path) -> dict[str, list[list[float]]]:
+    """Every loss and diagnostic at every logged step and the evaluations, [[step, value], ...] per tag."""
+    script, flags = RUNS[name]
+    m = load_script(script)
+    cwd = os.getcwd()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    os.makedirs(directory, exist_ok=True)
+    os.chdir(directory)
+    try:
+        summary = m.main(m.Args(**COMMON | flags | {"exp_name": name, "eval_freq": flags["total_timesteps"]}))
+    finally:
+        os.chdir(cwd)
+        torch.set_num_threads(threads)
+    assert summary["status"] == "completed"
+    tags = scalar_tags(directory / summary["run_dir"])
+    keep = ("losses/", "diagnostics/", "eval/")
+    return {tag: [[s, v] for s, v in values] for tag, values in sorted(tags.items()) if tag.startswith(keep)}
+
+
+@pytest.mark.parametrize("name", RUNS)
+def test_a_seeded_run_gives_the_recorded_numbers(name, tmp_path):
+    # bugs caught: any change of what a run computes or draws: a term moved to another pass, a mode letter read from
+    # another position, an RNG draw added, removed or reordered (acting, sampling, augmentation, evaluation), a default
+    # changed, a step taken in another order. (A refactoring that keeps every number passes.)
+    golden = json.loads(GOLDEN.read_text())
+    want, got = golden["runs"][name], run_values(name, tmp_path)
+    assert set(got) == set(want), f"{name}: other tags than recorded"
+    assert any(tag.startswith("losses/") and len(v) >= 8 for tag, v in got.items()), "too few log steps to compare"
+    same_machine = golden["machine"] == machine()
+    for tag, values in want.items():
+        assert [s for s, _ in got[tag]] == [s for s, _ in values], f"{name} {tag}: other log steps"
+        for (step, v), (_, w) in zip(got[tag], values, strict=True):
+            if same_machine:
+                assert v == w or (math.isnan(v) and math.isnan(w)), f"{name} {tag} at step {step}: {v} != recorded {w}"
+            else:
+                assert v == pytest.approx(w, rel=1e-4, abs=1e-6), f"{name} {tag} at step {step}: {v} vs recorded {w}"
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--record"]:
+        sys.exit(__doc__)
+    import tempfile
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = {name: run_values(name, Path(tmp) / name) for name in RUNS}
+    GOLDEN.write_text(json.dumps({"machine": machine(), "root": str(ROOT.name), "runs": runs}, indent=1) + "\n")
+    print(f"wrote {GOLDEN} ({len(runs)} runs)")
