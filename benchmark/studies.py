@@ -545,9 +545,21 @@ def make_executor(out: Path, cluster: Cluster):
     return executor
 
 
+# seconds between two looks at the jobs: a local job's done() polls its process, a SLURM job's stats a shared folder
+LOCAL_POLL_S, SLURM_POLL_S = 0.2, 10.0
+
+
+def job_status(job) -> str:
+    try:
+        return job.result()
+    except Exception as e:  # a job that crashed outside the script (e.g. killed by SLURM)
+        return f"failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+
+
 def submit(runs: list[Run], out: Path, cluster: Cluster, wait: bool = True) -> dict[str, str]:
     """Run (locally, at most cluster.workers at once) or submit (SLURM) the unfinished runs; returns
-    "<study>/<run name>" -> status (SLURM without wait: the job id)."""
+    "<study>/<run name>" -> status (SLURM without wait: the job id). Each run's status is printed as it
+    ends, so a long study shows its finished runs (and failures, with their logs) long before its end."""
     results = {f"{run.study}/{run.name}": f"skipped ({s})" for run in runs if (s := finished_status(run_folder(out, run)))}
     pending = [run for run in runs if f"{run.study}/{run.name}" not in results]
     if not pending:
@@ -557,29 +569,33 @@ def submit(runs: list[Run], out: Path, cluster: Cluster, wait: bool = True) -> d
 
         cloudpickle.register_pickle_by_value(sys.modules[__name__])
     executor = make_executor(out, cluster)
+    ended = {}
+
+    def still_running(jobs: list) -> list:
+        for run, job in jobs:
+            if job.done():
+                key = f"{run.study}/{run.name}"
+                ended[key] = job_status(job)
+                print(f"{key}: {ended[key]}", flush=True)
+        return [(run, job) for run, job in jobs if f"{run.study}/{run.name}" not in ended]
+
     if cluster.slurm:
+        poll_s = SLURM_POLL_S
         with executor.batch():
-            jobs = [(run, executor.submit(Execute(), run, str(out))) for run in pending]
+            running = [(run, executor.submit(Execute(), run, str(out))) for run in pending]
         if not wait:
-            return results | {f"{run.study}/{run.name}": f"submitted (job {job.job_id})" for run, job in jobs}
+            return results | {f"{run.study}/{run.name}": f"submitted (job {job.job_id})" for run, job in running}
     else:
-        jobs, running = [], []
+        poll_s, running = LOCAL_POLL_S, []
         for run in pending:
             while len(running) >= cluster.workers:
-                time.sleep(0.2)
-                running = [job for job in running if not job.done()]
-            job = executor.submit(Execute(), run, str(out))
+                time.sleep(poll_s)
+                running = still_running(running)
+            running.append((run, executor.submit(Execute(), run, str(out))))
             print(f"{run.study}/{run.name}: started", flush=True)
-            jobs.append((run, job))
-            running.append(job)
-    for run, job in jobs:
-        key = f"{run.study}/{run.name}"
-        try:
-            results[key] = job.result()
-        except Exception as e:  # a job that crashed outside the script (e.g. killed by SLURM)
-            results[key] = f"failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
-        print(f"{key}: {results[key]}", flush=True)
-    return results
+    while running := still_running(running):
+        time.sleep(poll_s)
+    return results | {f"{run.study}/{run.name}": ended[f"{run.study}/{run.name}"] for run in pending}
 
 
 def parse_overrides(items: list[str]) -> dict[str, str]:

@@ -474,6 +474,7 @@ def test_tiny_study_end_to_end_resumes_and_plots(tmp_path):
     first = run_cli("benchmark/studies.py", *cli, cwd=tmp_path, timeout=120)
     assert first.returncode == 0, first.stdout + first.stderr
     assert "6 runs: 0 already done (skipped), 6 run or submitted, 0 failed" in first.stdout
+    assert sum(line.endswith(": completed") for line in first.stdout.splitlines()) == 6  # each run's line, as it ended
     summaries = sorted(out.glob("*/*/runs/*/summary.json"))
     assert len(summaries) == 6 and all(read_json(p)["status"] == "completed" for p in summaries)
     stamps = {p: p.stat().st_mtime_ns for p in summaries}
@@ -503,6 +504,62 @@ def test_tiny_study_end_to_end_resumes_and_plots(tmp_path):
         means[config] = (mean, cell.startswith("**"))
     best = max(means, key=lambda c: means[c][0])
     assert [c for c, (_, bold) in means.items() if bold] == [best]
+
+
+@pytest.mark.parametrize("workers", [2, 3])
+def test_each_run_is_reported_as_it_ends_not_at_the_end_of_the_study(monkeypatch, tmp_path, capsys, workers):
+    # bugs caught: submit() waiting on the jobs in submission order (job.result() one after the other), so a run that
+    # ends early is printed only once every run before it has ended: a long study says nothing of its finished runs;
+    # (workers 2) a job that ends while the others wait for a free worker dropped from the report
+    transcript = []  # stdout, with a mark where each job ended
+
+    class FakeJob:  # ends once its done() has been asked `polls` times, as a local submitit job whose process exits
+        def __init__(self, config: str, polls: int, status: str):
+            self.config, self.polls, self.status = config, polls, status
+
+        def done(self) -> bool:
+            self.polls -= 1
+            if self.polls == 0:
+                transcript.extend([*capsys.readouterr().out.splitlines(), f"<{self.config} ended>"])
+            return self.polls <= 0
+
+        def result(self) -> str:
+            while not self.done():
+                pass
+            if self.status == "crash":
+                raise RuntimeError("killed by the OOM killer\nmore")
+            return self.status
+
+    class FakeExecutor:
+        def submit(self, fn, run, out):
+            return FakeJob(run.config, *{"TTT": (50, "completed"), "ETT": (3, "diverged"), "Origin": (5, "crash")}[run.config])
+
+    monkeypatch.setattr(studies, "make_executor", lambda out, cluster: FakeExecutor())
+    monkeypatch.setattr(studies, "LOCAL_POLL_S", 0)
+    results = studies.main(["lqr", "--seeds", "1", "--workers", str(workers), "--out", str(tmp_path)])
+    transcript += capsys.readouterr().out.splitlines()
+    line = {
+        "TTT": "lqr/ddpg__LQR-v0__TTT__1: completed",
+        "ETT": "lqr/ddpg__LQR-v0__ETT__1: diverged",
+        "Origin": "lqr/ddpg__LQR-v0__Origin__1: failed (RuntimeError: killed by the OOM killer)",
+    }
+    assert results == dict(s.split(": ", 1) for s in line.values())
+    # TTT, submitted first, ends last: ETT's and Origin's lines come out while it still runs; with 2 workers Origin
+    # starts once ETT has ended
+    started = {config: f"lqr/ddpg__LQR-v0__{config}__1: started" for config in ("TTT", "ETT", "Origin")}
+    ett_ends = ["<ETT ended>", line["ETT"]]
+    assert transcript == [
+        *(
+            [started["TTT"], started["ETT"], started["Origin"], *ett_ends]
+            if workers == 3
+            else [started["TTT"], started["ETT"], *ett_ends, started["Origin"]]
+        ),
+        "<Origin ended>",
+        line["Origin"],
+        "<TTT ended>",
+        line["TTT"],
+        "3 runs: 0 already done (skipped), 2 run or submitted, 1 failed",
+    ]
 
 
 def test_table_marks_diverged_runs_and_bolds_the_best(tmp_path):
