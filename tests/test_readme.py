@@ -6,10 +6,18 @@ import torch
 from conftest import ROOT
 
 
-def readme_snippet() -> str:
+def readme_section() -> str:
     readme = (ROOT / "README.md").read_text()
-    section = readme[readme.index("## MA-BN in your own code") :]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    return readme[readme.index("## MA-BN in your own code") :]
+
+
+def readme_snippet() -> str:
+    return re.search(r"```python\n(.*?)```", readme_section(), re.S).group(1)
+
+
+def readme_output() -> str:
+    """The lines the README says the snippet prints."""
+    return re.search(r"```text\n(.*?)```", readme_section(), re.S).group(1)
 
 
 def run_snippet() -> dict:
@@ -89,3 +97,50 @@ def test_readme_snippet_target_update_averages_parameters_and_running_statistics
     for name in ("actor", "critic"):
         for k, v in ns[f"{name}_target"].state_dict().items():
             torch.testing.assert_close(v, expected[name][k], rtol=0, atol=1e-7, msg=f"{name}_target {k}")
+
+
+def printed(out: str) -> list[tuple[str, list[tuple[str, str, str]], set[str]]]:
+    """show()'s lines as (update, [(step, mode, network)], the networks whose running statistics moved)."""
+    lines = []
+    for line in out.splitlines():
+        update, seen, moved_nets = re.fullmatch(r"(\w+) +(.*); running stats moved: (.*)", line).groups()
+        lines.append((update, re.findall(r"([\w-]+) ([TE]) \((\w+)\)", seen), set(moved_nets.split(", ")) - {"none"}))
+    return lines
+
+
+def test_readme_snippet_prints_the_modes_and_moved_statistics_as_they_were(capsys):
+    # bugs caught: the snippet's hook binding `name` late (every forward printed as critic_target's), `before` holding
+    # the running buffers rather than a copy (every update printed as moving nothing), a step label on another step's
+    # forward, the README's printed lines out of date with what the block prints
+    ns = run_snippet()
+    out = capsys.readouterr().out
+    assert out == readme_output()
+    assert printed(out) == [
+        (
+            "update_critic",
+            [("Actor-II", "T", "actor_target"), ("Critic-III", "T", "critic_target"), ("Critic-II", "T", "critic")],
+            {"critic", "actor_target", "critic_target"},
+        ),
+        ("update_actor", [("Actor-I", "T", "actor"), ("Critic-I", "E", "critic")], {"actor"}),
+        ("update_targets", [], {"actor_target", "critic_target"}),  # BN-soft
+        ("act", [("acting", "E", "actor")], set()),
+    ]
+    # actor ET, critic TET: each printed mode and moved network against this test's own hooks and copies
+    seen = spy(ns)
+    s, a, r, s2 = batch()
+    ns["actor_modes"], ns["critic_modes"] = "ET", "TET"
+    for update, steps, args, expected in (
+        (
+            "update_critic",
+            ["Actor-II", "Critic-III", "Critic-II"],
+            (s, a, r, s2, torch.zeros(len(s), 1)),
+            {"actor_target", "critic_target"},
+        ),
+        ("update_actor", ["Actor-I", "Critic-I"], (s,), {"critic"}),
+    ):
+        seen.clear()
+        before = running_stats(ns)
+        ns["show"](ns[update], steps, *args)
+        [(name, forwards, moved_nets)] = printed(capsys.readouterr().out)
+        assert name == update and [(net, mode) for _, mode, net in forwards] == [(net, "TE"[not train]) for net, train in seen]
+        assert moved_nets == moved(before, running_stats(ns)) == expected
