@@ -325,8 +325,8 @@ def test_appendix_letters_follow_the_paper():
     assert "appendix F's figures" in (ROOT / "benchmark/plot.py").read_text()
     readme = (ROOT / "README.md").read_text()
     assert "| App. F, LQR landscapes |" in readme and "CrossQ actor TT / TE / ET / Origin (App. G)" in readme
-    assert "Fig. 5 and App. G, actor" in readme
-    for wrong in ("App. G, LQR", "(App. F) |", "Fig. 5 and App. F", "appendix G's figures"):
+    assert "| App. G, CrossQ actor TT / TE / ET / Origin |" in readme and "| App. D, CrossQ Critic-I T / E / mixdata |" in readme
+    for wrong in ("App. G, LQR", "(App. F) |", "Fig. 5 and App. F", "appendix G's figures", "App. F, CrossQ", "App. D, LQR"):
         assert wrong not in readme + (ROOT / "benchmark/plot.py").read_text(), wrong
 
 
