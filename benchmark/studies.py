@@ -387,13 +387,13 @@ STUDIES: dict[str, Study] = {
     # the paper's SAC (Fig. 5 right: "in MuJoCo, ET performs best, while TT remains comparable to the baseline") at a
     # budget 2 CPU cores can pay; 5 evaluation episodes instead of the authors' 1, for less noisy curves
     "sac-actor-walker": Study(
-        "SAC Walker2d-v4, the authors' settings (sac_mabn.py --crossq-style), 20k steps: actor TT / TE / ET / Origin",
+        "SAC Walker2d-v4, the authors' settings (sac_mabn.py --crossq-style), 15k steps: actor TT / TE / ET / Origin",
         (
             Grid(
                 "sac_mabn.py",
                 ("Walker2d-v4",),
                 {label: PAPER_SAC | flags | {"eval-episodes": "5"} for label, flags in ACTOR.items()},
-                budget=(20_000, 5000, 1000),
+                budget=(15_000, 5000, 1000),
             ),
         ),
         seeds=(1, 2, 3),

@@ -395,7 +395,7 @@ def test_issue_11_checks_have_their_settings():
 
     walker, envs, scripts = cells("sac-actor-walker")
     assert envs == {"Walker2d-v4"} and scripts == {"sac_mabn.py"} and studies.STUDIES["sac-actor-walker"].seeds == (1, 2, 3)
-    assert all((f["total-timesteps"], f["learning-starts"], f["eval-episodes"]) == ("20000", "5000", "5") for f in walker.values())
+    assert all((f["total-timesteps"], f["learning-starts"], f["eval-episodes"]) == ("15000", "5000", "5") for f in walker.values())
     assert all(
         {k: v for k, v in f.items() if k not in ("actor-modes", "actor-norm", "eval-episodes")}
         == {k: v for k, v in studies.PAPER_SAC.items() if k not in ("actor-modes", "actor-norm", "eval-episodes")}
