@@ -658,7 +658,8 @@ CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint c
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
-    "compile", "cudagraphs",  # the same math as eager: floats round differently, as on another device
+    "compile",
+    "cudagraphs",  # the same math as eager: floats round differently, as on another device
     "track",
     "wandb_project_name",
     "wandb_entity",
