@@ -774,11 +774,11 @@ def filled_part(t: torch.Tensor | np.ndarray, n: int) -> torch.Tensor:
     return t[:n].cpu() if t.is_cuda else torch.from_numpy(t.numpy()[:n])
 
 
-def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generators: dict, loop: dict) -> str:
+def save_checkpoint(run_dir: str, step: int, args: Args, saved: dict, generators: dict, loop: dict) -> str:
     """Write <run dir>/checkpoints/step_<step>.pt atomically: a temporary file in the same directory,
     fsync, rename. Only then is the oldest of three removed, so a kill at any point loses nothing.
 
-    objects: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
+    saved: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
     generators: name -> numpy Generators or RandomStates besides the global RNGs (the envs', the buffer's);
     loop: counters, clocks and last metrics, returned as they were by restore_checkpoint."""
     directory = os.path.join(run_dir, "checkpoints")
@@ -788,7 +788,7 @@ def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generato
         "script": os.path.basename(__file__),
         "config": asdict(args),
         "step": step,
-        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in objects.items()},
+        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in saved.items()},
         "rng": rng_state(generators),
         "loop": loop,
     }
@@ -807,9 +807,9 @@ def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generato
     return path
 
 
-def restore_checkpoint(ckpt: dict, objects: dict, generators: dict) -> dict:
-    """Load a checkpoint into the freshly built objects and RNGs; return its loop state."""
-    for name, obj in objects.items():
+def restore_checkpoint(ckpt: dict, saved: dict, generators: dict) -> dict:
+    """Load a checkpoint into the freshly built objects of `saved` and the RNGs; return its loop state."""
+    for name, obj in saved.items():
         if name not in ckpt["objects"]:
             continue  # the buffer of a --no-checkpoint-buffer run
         if isinstance(obj, torch.Tensor):

@@ -6,6 +6,7 @@ dynamo alone (backend="eager"); a graph costs one to three seconds of tracing. -
 refusals, and the benchmark's CPU version of it (CudaGraphModule passes through without CUDA)."""
 
 import copy
+import dataclasses
 import functools
 import os
 import sys
@@ -93,6 +94,14 @@ def agent(name: str, actor_modes: str, critic_modes: str, **flags):
     return a
 
 
+def sac_steps(a, compiled: bool, backend: str = "inductor") -> tuple:
+    """sac_mabn.py's update_critic(data) and update_actor(data, buffer_x), eager or compiled, as its main builds them."""
+    m = a.m
+    temperature = m.Temperature(a.log_alpha, a.alpha, -2.0)
+    nets, optimizers = m.Nets(a.actor, a.qf, a.qf_target), m.Optimizers(a.actor_opt, a.q_opt, a.alpha_opt)
+    return m.update_steps(nets, optimizers, temperature, dataclasses.replace(a.args, compile=compiled), backend)
+
+
 def warmup_steps(a) -> int:
     """Steps until each update step has run twice: BatchRenorm's warm-up count is a constant in the first graph and an
     integer input from the second on (dynamo's automatic dynamic), a recompile within the first updates."""
@@ -101,7 +110,8 @@ def warmup_steps(a) -> int:
 
 def train(name: str, a, passes: tuple, steps: range, g: torch.Generator, after_warmup=None) -> list[dict]:
     """The training loop's update schedule: acting (actor in E), the critic step, the actor steps, the target update,
-    and after the warm-up an evaluation (every network in E)."""
+    and after the warm-up an evaluation (every network in E). passes: the steps' passes (for sac_mabn.py its steps,
+    update_critic and update_actor)."""
     m, args, out = a.m, a.args, []
     for step in steps:
         m.set_mode(a.actor, "E")
@@ -112,17 +122,17 @@ def train(name: str, a, passes: tuple, steps: range, g: torch.Generator, after_w
                 metrics |= m.update_actor(data, None, a.actor, a.qf, a.actor_opt, args, passes[1])
                 m.update_target(a.actor, a.actor_target, args.tau, args.target_norm_stats)
                 m.update_target(a.qf, a.qf_target, args.tau, args.target_norm_stats)
+        elif name == "sac":
+            update_critic, update_actor = passes
+            metrics = update_critic(data)
+            if step % args.policy_frequency == 0:
+                for _ in range(args.policy_frequency):
+                    metrics |= update_actor(data, None)
+            m.update_target(a.qf, a.qf_target, args.tau, args.target_norm_stats)
         else:
-            critic = (data, a.actor, a.qf, a.qf_target) if name == "sac" else (data, a.actor, a.qf)
-            metrics = m.update_critic(*critic, a.alpha, a.q_opt, args, passes[0])
-            delay = args.policy_delay if name == "crossq" else args.policy_frequency
-            if step % delay == 0:
-                for _ in range(1 if name == "crossq" else delay):
-                    metrics |= m.update_actor(
-                        data, None, a.actor, a.qf, a.log_alpha, a.alpha, a.actor_opt, a.alpha_opt, -2.0, args, passes[1]
-                    )
-            if name == "sac":
-                m.update_target(a.qf, a.qf_target, args.tau, args.target_norm_stats)
+            metrics = m.update_critic(data, a.actor, a.qf, a.alpha, a.q_opt, args, passes[0])
+            if step % args.policy_delay == 0:
+                metrics |= m.update_actor(data, None, a.actor, a.qf, a.log_alpha, a.alpha, a.actor_opt, a.alpha_opt, -2.0, args, passes[1])
         out.append({k: v.detach().clone() for k, v in metrics.items()})
         if step == steps[0] + warmup_steps(a) - 1 and after_warmup:
             after_warmup()
@@ -148,10 +158,14 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
     backend = "aot_eager" if critic_modes == "ETT" else "eager"
     torch._dynamo.reset()
     counters.clear()
-    passes = (m.compile_passes(m.critic_passes, backend=backend), m.compile_passes(m.actor_passes, backend=backend))
+    if name == "sac":
+        passes, eager_passes = sac_steps(compiled, True, backend), sac_steps(eager, False)
+    else:
+        passes = (m.compile_passes(m.critic_passes, backend=backend), m.compile_passes(m.actor_passes, backend=backend))
+        eager_passes = (m.critic_passes, m.actor_passes)
     warm = {}
     torch.manual_seed(1)
-    expected = train(name, eager, (m.critic_passes, m.actor_passes), range(STEPS), torch.Generator().manual_seed(2))
+    expected = train(name, eager, eager_passes, range(STEPS), torch.Generator().manual_seed(2))
     torch.manual_seed(1)
     got = train(name, compiled, passes, range(STEPS), torch.Generator().manual_seed(2), lambda: warm.update(counters["stats"]))
 
@@ -203,8 +217,8 @@ def test_main_compiles_each_step_once(tmp_path, monkeypatch):
     m = script("sac")
     monkeypatch.chdir(tmp_path)
     compiled = []
-    real = m.compile_passes
-    monkeypatch.setattr(m, "compile_passes", lambda passes: compiled.append(passes.__name__) or real(passes, backend="eager"))
+    real = m.compile_gradients
+    monkeypatch.setattr(m, "compile_gradients", lambda gradients, backend: compiled.append(gradients.__name__) or real(gradients, "eager"))
     sizes = {"actor_hidden": (8,), "critic_hidden": (8,), "batch_size": B}
     args = m.Args(
         env_id="Pendulum-v1",
@@ -222,7 +236,7 @@ def test_main_compiles_each_step_once(tmp_path, monkeypatch):
     first = m.main(args)
     graphs = counters["stats"]["unique_graphs"]
     second = m.main(args)  # new networks: the first run's graphs serve them, nothing compiles again
-    assert compiled == ["critic_passes", "actor_passes"] * 2
+    assert compiled == ["critic_gradients", "actor_gradients"] * 2
     assert first["status"] == second["status"] == "completed"
     assert 2 <= graphs <= 4 and counters["stats"]["unique_graphs"] == graphs, (graphs, counters["stats"])
     assert not counters["graph_break"]

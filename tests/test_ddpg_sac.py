@@ -58,15 +58,23 @@ def one_update(name: str, args, nets, data, mix=None) -> dict:
         before = snapshot(nets["qf"], buffers=False)
         metrics = m.update_actor(data, mix, nets["actor"], nets["qf"], a_opt, args)
     else:
-        log_alpha = torch.zeros((), requires_grad=True)
-        alpha = log_alpha.detach().exp()
-        m.update_critic(data, nets["actor"], nets["qf"], nets["qf_target"], alpha, q_opt, args)
+        update_critic, update_actor = sac_steps(args, nets, q_opt, a_opt)
+        update_critic(data)
         before = snapshot(nets["qf"], buffers=False)
-        metrics = m.update_actor(data, mix, nets["actor"], nets["qf"], log_alpha, alpha, a_opt, torch.optim.Adam([log_alpha]), -2.0, args)
+        metrics = update_actor(data, mix)
     after = snapshot(nets["qf"], buffers=False)
     for k in before:  # (a Critic-I T pass moves the critic's running stats: that is checked elsewhere)
         assert torch.equal(before[k], after[k]), f"the actor step changed critic parameter or gradient {k}"
     return metrics
+
+
+def sac_steps(args, nets, q_opt, a_opt):
+    """sac_mabn.py's update_critic(data) and update_actor(data, buffer_x), as its main builds them (qf_target None under
+    --crossq-style)."""
+    log_alpha = torch.zeros((), requires_grad=True)
+    temperature = sac.Temperature(log_alpha, log_alpha.detach().exp(), -2.0)
+    optimizers = sac.Optimizers(a_opt, q_opt, torch.optim.Adam([log_alpha]))
+    return sac.update_steps(sac.Nets(nets["actor"], nets["qf"], nets.get("qf_target")), optimizers, temperature, args)
 
 
 def snapshot(net: nn.Module, buffers: bool = True) -> dict[str, torch.Tensor]:
@@ -135,12 +143,11 @@ def test_sac_crossq_style_every_step_runs_in_its_mode(actor_modes, critic_modes)
     nets = build("sac", args)
     del nets["qf_target"]
     log = record_norm_forwards(nets, sac.MemberBatchNorm)
-    log_alpha = torch.zeros((), requires_grad=True)
-    alpha = log_alpha.detach().exp()
     data = random_batch(sac)
-    sac.update_critic(data, nets["actor"], nets["qf"], None, alpha, sac.make_optimizer(nets["qf"].parameters(), args, 1e-3), args)
-    a_opt = sac.make_optimizer(nets["actor"].parameters(), args, 1e-3)
-    sac.update_actor(data, None, nets["actor"], nets["qf"], log_alpha, alpha, a_opt, torch.optim.Adam([log_alpha]), -2.0, args)
+    q_opt, a_opt = (sac.make_optimizer(nets[k].parameters(), args, 1e-3) for k in ("qf", "actor"))
+    update_critic, update_actor = sac_steps(args, nets, q_opt, a_opt)
+    update_critic(data)
+    update_actor(data, None)
     joint = critic_modes[1:] == "TT"
     expected = {
         "actor": [(actor_modes[1], B), (actor_modes[0], B)],
@@ -190,7 +197,8 @@ def test_acting_and_evaluation_leave_running_stats_alone(name, critic_i):
     one_update(name, args, nets, random_batch(m, act_dim=1))  # a real Critic-I pass (in T the Q bias needs its batch)
     actor, qf = nets["actor"], nets["qf"]
     before = snapshot(actor) | snapshot(qf)
-    result = m.evaluate(actor, qf, env, args, torch.device("cpu")) if name == "ddpg" else m.evaluate(actor, env, args, torch.device("cpu"))
+    cpu = torch.device("cpu")
+    result = m.evaluate(actor, qf, env, args, cpu) if name == "ddpg" else m.evaluate(actor, env, args.eval_episodes, cpu)
     after = snapshot(actor) | snapshot(qf)
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert math.isfinite(result["eval/episodic_return"]) and env.episode_ends == [20, 40]

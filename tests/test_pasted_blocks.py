@@ -17,14 +17,17 @@ BLOCKS = {
         "def setup_torch",
         "class Progress",
     ),
+    "run": (r"^# ---- pasted block: run \(.*?^# ---- end of pasted block: run ----$", "class Run", "def steps"),
 }
+# the scripts that carry each block where not all five do yet (issue 19: the run block is ported script by script)
+CARRIERS = {"run": ["sac_mabn.py"]}
 
 
 @pytest.mark.parametrize("name", BLOCKS)
 def test_pasted_blocks_are_identical(name):
     pattern, *landmarks = BLOCKS[name]
     blocks = {}
-    for script in SCRIPTS:
+    for script in CARRIERS.get(name, SCRIPTS):
         found = re.findall(pattern, (ROOT / script).read_text(), re.M | re.S)
         assert len(found) == 1, f"{script} must hold the {name} block exactly once"
         blocks[script] = found[0]

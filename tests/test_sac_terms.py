@@ -61,7 +61,9 @@ def make_nets(args):
     """Actor, twin critic and a target critic perturbed away from it (parameters and running statistics); every
     norm layer with running statistics and affine parameters far from their initial 0, 1."""
     torch.manual_seed(0)
-    actor = sac.Actor(SPACES, args.actor_hidden, sac.norm_config(args, args.actor_norm), args.log_std_bounds, args.log_std_clip, args.log_prob)
+    actor = sac.Actor(
+        SPACES, args.actor_hidden, sac.norm_config(args, args.actor_norm), args.log_std_bounds, args.log_std_clip, args.log_prob
+    )
     qf = sac.TwinCritic(SPACES, args.critic_hidden, sac.norm_config(args, args.critic_norm))
     qf_target = copy.deepcopy(qf)
     with torch.no_grad():
@@ -87,6 +89,15 @@ def make_batch(n: int = B, seed: int = 1):
     return sac.Batch(obs, actions, rewards, next_obs, terminations)
 
 
+def update_steps(args, actor, qf, qf_target, q_optimizer=None, actor_optimizer=None, log_alpha=None, alpha=ALPHA, alpha_optimizer=None):
+    """The script's update_critic(data) and update_actor(data, buffer_x) on these networks and optimizers, as main builds them."""
+    temperature, optimizers = (
+        sac.Temperature(log_alpha, torch.as_tensor(alpha), -2.0),
+        sac.Optimizers(actor_optimizer, q_optimizer, alpha_optimizer),
+    )
+    return sac.update_steps(sac.Nets(actor, qf, qf_target), optimizers, temperature, args)
+
+
 MODES = [("TT", "ETT"), ("EE", "TEE")]  # MA-BN; and E wherever MA-BN has T
 
 
@@ -100,7 +111,8 @@ def test_soft_target_and_critic_loss(actor_modes, critic_modes):
     data = make_batch()
     actor0, qf0, target0 = (copy.deepcopy(net) for net in (actor, qf, qf_target))
     torch.manual_seed(7)
-    metrics = sac.update_critic(data, actor, qf, qf_target, torch.tensor(ALPHA), torch.optim.SGD(qf.parameters(), lr=LR), args)
+    update_critic, _ = update_steps(args, actor, qf, qf_target, q_optimizer=torch.optim.SGD(qf.parameters(), lr=LR))
+    metrics = update_critic(data)
     torch.manual_seed(7)  # the same noise as the script's one draw
     noise = script_noise()
     with torch.no_grad():
@@ -132,7 +144,8 @@ def test_actor_and_temperature_losses_and_diagnostics(actor_modes, critic_modes,
     actor0, qf0 = copy.deepcopy(actor), copy.deepcopy(qf)
     actor_optimizer, alpha_optimizer = torch.optim.SGD(actor.parameters(), lr=LR), torch.optim.Adam([log_alpha], lr=0.01)
     torch.manual_seed(7)
-    metrics = sac.update_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, -2.0, args)
+    _, update_actor = update_steps(args, actor, qf, None, None, actor_optimizer, log_alpha, alpha, alpha_optimizer)
+    metrics = update_actor(data, mix)
     torch.manual_seed(7)
     pi, log_pi = sample_by_hand(actor0, data.obs, actor_modes[0], script_noise())
     obs, actions = (torch.cat([data.obs, mix.obs]), torch.cat([pi, mix.actions])) if mixed else (data.obs, pi)
@@ -179,7 +192,8 @@ def test_loop_runs_cleanrls_schedule_and_moves_the_target_by_tau(tmp_path, monke
     # call; 1 - tau (or another tau); --target-norm-stats not passed through; the actor updated once instead of
     # policy_frequency times every policy_frequency steps; the target moved before the critic update of its step
     monkeypatch.chdir(tmp_path)
-    real_update_target, real_update_critic, real_update_actor, events = sac.update_target, sac.update_critic, sac.update_actor, []
+    real_update_target, events = sac.update_target, []
+    real_critic_gradients, real_actor_gradients = sac.critic_gradients, sac.actor_gradients
 
     def update_target(online, target, tau, norm_stats):
         old = [p.clone() for p in target.parameters()]
@@ -190,17 +204,17 @@ def test_loop_runs_cleanrls_schedule_and_moves_the_target_by_tau(tmp_path, monke
         assert all(torch.equal(a, b) for a, b in zip(sac.norm_buffers(target), sac.norm_buffers(online), strict=True))
         events.append(("target", tau, norm_stats))
 
-    def update_critic(*a):
+    def critic_gradients(*a):
         events.append("critic")
-        return real_update_critic(*a)
+        return real_critic_gradients(*a)
 
-    def update_actor(*a):
+    def actor_gradients(*a):
         events.append("actor")
-        return real_update_actor(*a)
+        return real_actor_gradients(*a)
 
     monkeypatch.setattr(sac, "update_target", update_target)
-    monkeypatch.setattr(sac, "update_critic", update_critic)
-    monkeypatch.setattr(sac, "update_actor", update_actor)
+    monkeypatch.setattr(sac, "critic_gradients", critic_gradients)
+    monkeypatch.setattr(sac, "actor_gradients", actor_gradients)
     args = tiny_args(total_timesteps=30, learning_starts=10, policy_frequency=2, target_network_frequency=3, tau=0.2)
     sac.main(dataclasses.replace(args, target_norm_stats="copy", batch_size=8, eval_freq=1000, eval_episodes=1))
     want = []
@@ -215,27 +229,21 @@ def test_main_tunes_alpha_toward_minus_the_action_dim_and_each_optimizer_takes_i
     # --policy-lr instead of CleanRL's --q-lr; an optimizer given another network's parameters (or not log alpha)
     monkeypatch.chdir(tmp_path)
     seen = {}
-    real_critic, real_actor = sac.update_critic, sac.update_actor
+    real_update_steps = sac.update_steps
 
-    def update_critic(data, actor, qf, qf_target, alpha, q_optimizer, *a):
-        seen["critic"] = (qf, q_optimizer)
-        return real_critic(data, actor, qf, qf_target, alpha, q_optimizer, *a)
+    def update_steps(nets, optimizers, temperature, args):
+        seen.update(nets=nets, optimizers=optimizers, temperature=temperature)
+        return real_update_steps(nets, optimizers, temperature, args)
 
-    def update_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a):
-        seen["actor"] = (actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy)
-        return real_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a)
-
-    monkeypatch.setattr(sac, "update_critic", update_critic)
-    monkeypatch.setattr(sac, "update_actor", update_actor)
+    monkeypatch.setattr(sac, "update_steps", update_steps)
     args = tiny_args(env_id="SacTermsHopper-v0", total_timesteps=12, learning_starts=10, batch_size=8, eval_freq=1000, eval_episodes=1)
     assert sac.main(dataclasses.replace(args, policy_lr=2e-4, q_lr=5e-4))["status"] == "completed"  # both apart from 3e-4, 1e-3
-    qf, q_optimizer = seen["critic"]
-    actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy = seen["actor"]
-    assert target_entropy == -3.0  # -|A|: Hopper has 3 torques
+    nets, optimizers, temperature = seen["nets"], seen["optimizers"], seen["temperature"]
+    assert temperature.target_entropy == -3.0  # -|A|: Hopper has 3 torques
     for optimizer, params, lr in (
-        (q_optimizer, qf.parameters(), 5e-4),
-        (actor_optimizer, actor.parameters(), 2e-4),
-        (alpha_optimizer, [log_alpha], 5e-4),
+        (optimizers.qf, nets.qf.parameters(), 5e-4),
+        (optimizers.actor, nets.actor.parameters(), 2e-4),
+        (optimizers.alpha, [temperature.log_alpha], 5e-4),
     ):
         (group,) = optimizer.param_groups
         assert isinstance(optimizer, torch.optim.Adam) and group["lr"] == lr
@@ -494,7 +502,8 @@ def test_crossq_style_target_runs_on_the_online_critic(actor_modes, critic_modes
     actor0, qf0 = copy.deepcopy(actor), copy.deepcopy(qf)
     sizes = count_forwards(qf)
     torch.manual_seed(7)
-    metrics = sac.update_critic(data, actor, qf, None, torch.tensor(ALPHA), torch.optim.SGD(qf.parameters(), lr=LR), args)
+    update_critic, _ = update_steps(args, actor, qf, None, q_optimizer=torch.optim.SGD(qf.parameters(), lr=LR))
+    metrics = update_critic(data)
     torch.manual_seed(7)
     with torch.no_grad():
         next_actions, next_log_pi = sample_by_hand_sbx(actor0, data.next_obs, actor_modes[1], script_noise())
