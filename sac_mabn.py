@@ -52,11 +52,9 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """run each update step's passes, losses and gradients as one torch.compile graph (the optimizer steps stay
-    eager); the first updates compile (a minute or more on a CPU), later ones never recompile"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates compile)"""
     cudagraphs: bool = False
-    """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it
-    (tensordict's CudaGraphModule, as in LeanRL); under brn, recording waits until --brn-warmup-steps have passed"""
+    """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it"""
     track: bool = False
     """log to Weights and Biases as well (needs `pip install wandb`)"""
     wandb_project_name: str = "ma-bn"
@@ -128,8 +126,7 @@ class Args:
     bn_eps: float | None = None
     """norm epsilon; default 1e-5 for bn, 1e-3 for brn"""
     brn_warmup_steps: int = 100_000
-    """training forwards of each BatchRenorm layer that behave as plain BN (crossq_mabn.py counts updates instead, as
-    CrossQ's code)"""
+    """training forwards of each BatchRenorm layer that behave as plain BN"""
     brn_rmax: float = 3.0
     """BatchRenorm's clip of r"""
     brn_dmax: float = 5.0
@@ -146,114 +143,15 @@ class Args:
     eval_episodes: int = 10
     """episodes per evaluation"""
     log_freq: int = 100
-    """steps between logged losses; also how often divergence is checked (the only host sync)"""
+    """steps between logged losses, which is also when divergence is checked"""
     checkpoint_freq: int = 100_000
-    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept; also one at the end); 0 = off.
-    SIGTERM (e.g. SLURM preemption) or SIGINT (Ctrl-C) at any time finishes the current step, writes a checkpoint,
-    sets summary.json's status to interrupted and exits with status 130"""
+    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept, and one at the end);
+    0 = off. SIGTERM or Ctrl-C finishes the step, writes a checkpoint and exits with status 130"""
     checkpoint_buffer: bool = True
-    """save the replay buffer's filled part in checkpoints; without it they are small, but a resumed run refills the
-    buffer (--learning-starts more steps of random actions) before it updates again"""
+    """save the replay buffer's filled part in checkpoints (without it, a resumed run refills the buffer first)"""
     resume: str | None = None
-    """continue a run, in its run directory, from a checkpoint file or a run directory's newest checkpoint: networks,
-    optimizers, buffer, RNGs, counters and logs go on as saved, but the environment restarts from a reset (an env's
-    internal state cannot in general be saved). Flags left at their defaults take the run's values; changing one that
-    shapes the run (env, sizes, norms, modes, ...) is refused"""
-
-
-class ConfigError(ValueError):
-    """A bad command-line value; its message is one sentence for the user."""
-
-
-def check_args(args: Args) -> None:
-    """Refuse bad input before anything is built."""
-    if args.actor_modes not in ActorModes.__args__:
-        raise ConfigError(f"--actor-modes must be one of {', '.join(ActorModes.__args__)}, got {args.actor_modes!r}.")
-    if args.critic_modes not in CriticModes.__args__:
-        raise ConfigError(f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}.")
-    for flag, kind in (("--actor-norm", args.actor_norm), ("--critic-norm", args.critic_norm)):
-        if kind not in NormKind.__args__:
-            raise ConfigError(f"{flag} must be one of {', '.join(NormKind.__args__)}, got {kind!r}.")
-    batch_norms = {"bn", "brn"} & {args.actor_norm, args.critic_norm}
-    if args.batch_size < 2 and batch_norms:
-        raise ConfigError(
-            f"--batch-size {args.batch_size} is too small for {'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
-        )
-    if args.batch_size < 1:
-        raise ConfigError(f"--batch-size must be positive, got {args.batch_size}.")
-    if args.critic_i_mix_ratio < 0:
-        raise ConfigError(f"--critic-i-mix-ratio must be >= 0 (0 turns mixing off), got {args.critic_i_mix_ratio}.")
-    if args.critic_i_mix_ratio > 0:
-        if args.critic_modes[0] != "T" or args.critic_norm not in ("bn", "brn"):
-            raise ConfigError(
-                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn and Critic-I in T mode (--critic-modes T..)."
-            )
-        if args.batch_size // args.critic_i_mix_ratio < 1:
-            raise ConfigError(
-                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of at most --batch-size {args.batch_size}."
-            )
-    if args.learning_starts >= args.total_timesteps:
-        raise ConfigError(
-            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps}, or no update would ever run."
-        )
-    for flag, value in (
-        ("--buffer-size", args.buffer_size),
-        ("--eval-freq", args.eval_freq),
-        ("--eval-episodes", args.eval_episodes),
-        ("--log-freq", args.log_freq),
-        ("--policy-frequency", args.policy_frequency),
-        ("--target-network-frequency", args.target_network_frequency),
-    ):
-        if value < 1:
-            raise ConfigError(f"{flag} must be positive, got {value}.")
-    if args.checkpoint_freq < 0:
-        raise ConfigError(f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}.")
-    for flag, value, interval in (
-        ("--seed", args.seed, "[0, inf)"),
-        ("--learning-starts", args.learning_starts, "[0, inf)"),
-        ("--gamma", args.gamma, "[0, 1]"),
-        ("--tau", args.tau, "(0, 1]"),
-        ("--policy-lr", args.policy_lr, "(0, inf)"),
-        ("--q-lr", args.q_lr, "(0, inf)"),
-        ("--adam-beta1", args.adam_beta1, "[0, 1)"),
-        ("--alpha", args.alpha, "(0, inf)"),
-        ("--bn-momentum", args.bn_momentum, "(0, 1]"),
-        ("--bn-eps", args.bn_eps, "(0, inf)"),
-        ("--brn-warmup-steps", args.brn_warmup_steps, "[0, inf)"),
-        ("--brn-rmax", args.brn_rmax, "[1, inf)"),
-        ("--brn-dmax", args.brn_dmax, "[0, inf)"),
-    ):
-        check_range(flag, value, interval)
-    low, high = args.log_std_bounds
-    if not -math.inf < low < high < math.inf:
-        raise ConfigError(f"--log-std-bounds must be two finite numbers, low < high, got {low} {high}.")
-    for flag, width in [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]:
-        if width < 1:
-            raise ConfigError(f"{flag} widths must be positive, got {width}.")
-    if args.env_id not in gym.registry:
-        raise ConfigError(
-            f"unknown --env-id {args.env_id!r}; gymnasium.pprint_registry() lists the valid ids (e.g. Hopper-v4, Humanoid-v4)."
-        )
-    probe = gym.make(args.env_id)
-    space = probe.action_space
-    probe.close()
-    if not isinstance(space, gym.spaces.Box):
-        raise ConfigError(
-            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (sdsac_mabn.py handles discrete ones)."
-        )
-    if args.cudagraphs and not args.compile:
-        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
-    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
-        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
-        print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
-            file=sys.stderr,
-        )
-
-
-def package_versions() -> dict[str, str]:
-    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
+    """continue a run in its run directory, from a checkpoint file or the directory's newest one (the environment
+    restarts from a reset); flags left out take the run's values, and a changed flag that shapes the run is refused"""
 
 
 def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
@@ -524,8 +422,7 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
 def compile_gradients(gradients, backend: str = "inductor"):
     """A gradients function under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each
     backward traced into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an
-    integer input rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards
-    and graph breaks do not depend on the backend.)"""
+    integer input rather than a constant to recompile on."""
     # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
     options = {"fallback_random": True} if backend == "inductor" else None
     compiled = torch.compile(gradients, fullgraph=True, backend=backend, options=options)
@@ -678,14 +575,108 @@ def main(args: Args) -> dict:
     return run.summary
 
 
+class ConfigError(ValueError):
+    """A bad command-line value; its message is one sentence for the user."""
+
+
+def check_args(args: Args) -> None:
+    """Refuse bad input before anything is built."""
+    if args.actor_modes not in ActorModes.__args__:
+        raise ConfigError(f"--actor-modes must be one of {', '.join(ActorModes.__args__)}, got {args.actor_modes!r}.")
+    if args.critic_modes not in CriticModes.__args__:
+        raise ConfigError(f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}.")
+    for flag, kind in (("--actor-norm", args.actor_norm), ("--critic-norm", args.critic_norm)):
+        if kind not in NormKind.__args__:
+            raise ConfigError(f"{flag} must be one of {', '.join(NormKind.__args__)}, got {kind!r}.")
+    batch_norms = {"bn", "brn"} & {args.actor_norm, args.critic_norm}
+    if args.batch_size < 2 and batch_norms:
+        raise ConfigError(
+            f"--batch-size {args.batch_size} is too small for {'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
+        )
+    if args.batch_size < 1:
+        raise ConfigError(f"--batch-size must be positive, got {args.batch_size}.")
+    if args.critic_i_mix_ratio < 0:
+        raise ConfigError(f"--critic-i-mix-ratio must be >= 0 (0 turns mixing off), got {args.critic_i_mix_ratio}.")
+    if args.critic_i_mix_ratio > 0:
+        if args.critic_modes[0] != "T" or args.critic_norm not in ("bn", "brn"):
+            raise ConfigError(
+                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn and Critic-I in T mode (--critic-modes T..)."
+            )
+        if args.batch_size // args.critic_i_mix_ratio < 1:
+            raise ConfigError(
+                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of at most --batch-size {args.batch_size}."
+            )
+    if args.learning_starts >= args.total_timesteps:
+        raise ConfigError(
+            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps}, or no update would ever run."
+        )
+    for flag, value in (
+        ("--buffer-size", args.buffer_size),
+        ("--eval-freq", args.eval_freq),
+        ("--eval-episodes", args.eval_episodes),
+        ("--log-freq", args.log_freq),
+        ("--policy-frequency", args.policy_frequency),
+        ("--target-network-frequency", args.target_network_frequency),
+    ):
+        if value < 1:
+            raise ConfigError(f"{flag} must be positive, got {value}.")
+    if args.checkpoint_freq < 0:
+        raise ConfigError(f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}.")
+    for flag, value, interval in (
+        ("--seed", args.seed, "[0, inf)"),
+        ("--learning-starts", args.learning_starts, "[0, inf)"),
+        ("--gamma", args.gamma, "[0, 1]"),
+        ("--tau", args.tau, "(0, 1]"),
+        ("--policy-lr", args.policy_lr, "(0, inf)"),
+        ("--q-lr", args.q_lr, "(0, inf)"),
+        ("--adam-beta1", args.adam_beta1, "[0, 1)"),
+        ("--alpha", args.alpha, "(0, inf)"),
+        ("--bn-momentum", args.bn_momentum, "(0, 1]"),
+        ("--bn-eps", args.bn_eps, "(0, inf)"),
+        ("--brn-warmup-steps", args.brn_warmup_steps, "[0, inf)"),
+        ("--brn-rmax", args.brn_rmax, "[1, inf)"),
+        ("--brn-dmax", args.brn_dmax, "[0, inf)"),
+    ):
+        check_range(flag, value, interval)
+    low, high = args.log_std_bounds
+    if not -math.inf < low < high < math.inf:
+        raise ConfigError(f"--log-std-bounds must be two finite numbers, low < high, got {low} {high}.")
+    for flag, width in [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]:
+        if width < 1:
+            raise ConfigError(f"{flag} widths must be positive, got {width}.")
+    if args.env_id not in gym.registry:
+        raise ConfigError(
+            f"unknown --env-id {args.env_id!r}; gymnasium.pprint_registry() lists the valid ids (e.g. Hopper-v4, Humanoid-v4)."
+        )
+    probe = gym.make(args.env_id)
+    space = probe.action_space
+    probe.close()
+    if not isinstance(space, gym.spaces.Box):
+        raise ConfigError(
+            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (sdsac_mabn.py handles discrete ones)."
+        )
+    if args.cudagraphs and not args.compile:
+        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        print(
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            file=sys.stderr,
+        )
+
+
+def package_versions() -> dict[str, str]:
+    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
+
+
 # ---- everything below is pasted verbatim in every script ----
 
 
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
 # Activations are kept feature-major, [members, features, batch], so that twin critics run as one
 # batched matmul and one batch norm over members*features normalizes every member's features over
-# the batch without a copy. A plain network is an ensemble of one. On a CPU this layout is also the
-# matmuls' fastest; the norm layers are written for it (benchmark/speed.py --profile).
+# the batch without a copy. A plain network is an ensemble of one.
 @dataclass(frozen=True)
 class NormConfig:
     kind: NormKind = "bn"
@@ -702,11 +693,10 @@ class NormConfig:
 class MemberBatchNorm(nn.BatchNorm1d):
     """torch.nn.BatchNorm1d on a [members, features, batch] tensor: statistics per member and feature.
 
-    BatchNorm1d's equations, written for speed on this layout (benchmark/speed.py --profile). T: normalize with the
-    batch mean and biased variance, then the affine, as one group norm with a group per feature (the same output and
-    gradient, through a CPU kernel 2-3x faster here than batch norm's, whose statistics loop is scalar); the running
-    mean and the unbiased running variance move by `momentum`, PyTorch's convention. E: batch norm's own
-    kernel with the running statistics (with autograd twice as fast here as folding them into a scale and shift).
+    BatchNorm1d's equations on this layout. T: normalize with the batch mean and biased variance, then the affine,
+    computed as one group norm with a group per feature (the same output and gradient, and faster on a CPU: README,
+    "Speed options"); the running mean and the unbiased running variance move by `momentum`, PyTorch's convention.
+    E: batch norm's own kernel with the running statistics.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -941,8 +931,6 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
 CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
-# 2: evaluations cut short by a stop signal (eval_due), the maze's visited cells, CrossQ's actions stored in [-1, 1]
-# 3: CrossQ's BatchRenorm num_batches_tracked counts the network's updates, no longer its training forwards
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
@@ -1167,7 +1155,7 @@ def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
     # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
-    # makes; the fill costs a pass over each allocation (1% of an update on the CPU)
+    # makes, at the cost of a pass over each allocation
     torch.utils.deterministic.fill_uninitialized_memory = False
     torch.backends.cudnn.deterministic = deterministic
     torch.backends.cudnn.benchmark = False

@@ -373,8 +373,7 @@ def make_env(env_id: str, seed: int, train: bool, max_frames: int, video_dir: st
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
 # Activations are kept feature-major, [members, features, batch], so that twin critics run as one
 # batched matmul and one batch norm over members*features normalizes every member's features over
-# the batch without a copy. A plain network is an ensemble of one. On a CPU this layout is also the
-# matmuls' fastest; the norm layers are written for it (benchmark/speed.py --profile).
+# the batch without a copy. A plain network is an ensemble of one.
 @dataclass(frozen=True)
 class NormConfig:
     kind: NormKind = "bn"
@@ -391,11 +390,10 @@ class NormConfig:
 class MemberBatchNorm(nn.BatchNorm1d):
     """torch.nn.BatchNorm1d on a [members, features, batch] tensor: statistics per member and feature.
 
-    BatchNorm1d's equations, written for speed on this layout (benchmark/speed.py --profile). T: normalize with the
-    batch mean and biased variance, then the affine, as one group norm with a group per feature (the same output and
-    gradient, through a CPU kernel 2-3x faster here than batch norm's, whose statistics loop is scalar); the running
-    mean and the unbiased running variance move by `momentum`, PyTorch's convention. E: batch norm's own
-    kernel with the running statistics (with autograd twice as fast here as folding them into a scale and shift).
+    BatchNorm1d's equations on this layout. T: normalize with the batch mean and biased variance, then the affine,
+    computed as one group norm with a group per feature (the same output and gradient, and faster on a CPU: README,
+    "Speed options"); the running mean and the unbiased running variance move by `momentum`, PyTorch's convention.
+    E: batch norm's own kernel with the running statistics.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -630,8 +628,6 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
 CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
-# 2: evaluations cut short by a stop signal (eval_due), the maze's visited cells, CrossQ's actions stored in [-1, 1]
-# 3: CrossQ's BatchRenorm num_batches_tracked counts the network's updates, no longer its training forwards
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
@@ -856,7 +852,7 @@ def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
     # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
-    # makes; the fill costs a pass over each allocation (1% of an update on the CPU)
+    # makes, at the cost of a pass over each allocation
     torch.utils.deterministic.fill_uninitialized_memory = False
     torch.backends.cudnn.deterministic = deterministic
     torch.backends.cudnn.benchmark = False
