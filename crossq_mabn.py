@@ -808,15 +808,21 @@ def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 
 class Progress:
     """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
-    the output is a file (SLURM logs). Each shows step/total, steps per second, the last episode's return and ETA."""
+    the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
+    ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
 
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None):
+    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
         self.stream = stream or sys.stdout
-        self.total, self.unit, self.tty = total, unit, self.stream.isatty()
+        self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
         self.every_s = 0.5 if self.tty else every_s
-        self.mark_time, self.mark_step = time.time(), start
-        self.shown = self.mark_time
+        self.marks = [(time.time(), start)]  # (time, step) of the lines shown, back to one at least window_s old
+        self.shown = self.marks[0][0]
         self.last_return: float | None = None
+        self.warmup_until: int | None = None  # while set, the ETA waits for the updates, which start at this step
+
+    def restart(self, step: int) -> None:
+        """Measure the rate from `step` on."""
+        self.marks = [(time.time(), step)]
 
     def step(self, step: int) -> None:
         """Call once per step: it only reads the clock, unless a line is due."""
@@ -826,12 +832,16 @@ class Progress:
             self.write(self.line(step, now), end="\r" if self.tty else "\n")
 
     def line(self, step: int, now: float) -> str:
-        sps = (step - self.mark_step) / max(now - self.mark_time, 1e-9)
-        if now - self.mark_time > 300:  # the rate over the last few minutes, not since the start
-            self.mark_time, self.mark_step = now, step
+        while len(self.marks) > 1 and now - self.marks[1][0] >= self.window_s:
+            self.marks.pop(0)
+        mark_time, mark_step = self.marks[0]
+        self.marks.append((now, step))
+        sps = (step - mark_step) / max(now - mark_time, 1e-9)
         eta = (self.total - step) / sps if sps > 0 else math.inf
         ret = "-" if self.last_return is None else f"{self.last_return:.1f}"
-        if not math.isfinite(eta):
+        if self.warmup_until is not None:
+            eta_text = f"after the warm-up (updates start at {self.unit} {self.warmup_until})"
+        elif not math.isfinite(eta):
             eta_text = "?"
         else:
             eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"

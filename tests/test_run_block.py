@@ -98,6 +98,62 @@ def test_progress_lines_for_a_file_and_a_terminal(monkeypatch):
     assert tty.getvalue().count("\r") >= 2 and "\n" not in tty.getvalue()
 
 
+def eta_seconds(line: str) -> float:
+    h, m, s = (int(x) for x in line.rsplit("ETA ", 1)[1].split(":"))
+    return 3600 * h + 60 * m + s
+
+
+def test_progress_eta_follows_the_recent_rate_not_the_warm_up(monkeypatch):
+    # bugs caught: steps per second (and so the ETA) averaged since the start, the warm-up's fast random steps in it
+    # (Humanoid: 00:24:56 early on, 06:37:45 at 3 minutes, where 22 hours are left); restart() that keeps the steps
+    # before it; an ETA from the warm-up's random steps while no update has run
+    out, now = io.StringIO(), [0.0]
+    monkeypatch.setattr(sac.time, "time", lambda: now[0])
+    progress = sac.Progress(1_000_000, stream=out, every_s=5.0)
+    progress.warmup_until = 5000
+    lines = {}
+    for t in range(1, 181):  # 470 random steps per second until step 5000, then 12.7 updates per second
+        now[0] = float(t)
+        step = 470 * t if 470 * t < 5000 else 5000 + round(12.7 * (t - 5000 / 470))
+        if step >= 5000 and progress.warmup_until is not None:  # what the run does when updates start
+            now[0] = 5000 / 470
+            progress.restart(5000)
+            progress.warmup_until, now[0] = None, float(t)
+        progress.step(step)
+        lines[t] = (out.getvalue().splitlines() or [""])[-1]
+    assert lines[5].endswith("ETA after the warm-up (updates start at step 5000)")
+    for t in (60, 180):
+        truth = (1_000_000 - int(lines[t].split()[1].split("/")[0])) / 12.7
+        assert eta_seconds(lines[t]) == pytest.approx(truth, rel=0.02), (t, lines[t])
+
+
+def test_the_console_says_when_updates_start(tmp_path, monkeypatch, capsys):
+    # bugs caught: no line when the updates start (the steps per second then fall, from about 470 to 12 on Humanoid,
+    # without a word), a line per update, a line at another step than --learning-starts; the warm-up's progress lines
+    # with an ETA from its random steps; the rate not restarted when the updates start
+    restarts = []
+
+    class EveryStep(sac.Progress):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.every_s = 0.0
+
+        def restart(self, step):
+            restarts.append(step)
+            super().restart(step)
+
+    monkeypatch.setattr(sac, "Progress", EveryStep)
+    monkeypatch.chdir(tmp_path)
+    tiny = dict(env_id="Pendulum-v1", batch_size=8, actor_hidden=(8,), critic_hidden=(8,), eval_freq=1000, eval_episodes=1)
+    assert sac.main(sac.Args(**tiny, total_timesteps=30, learning_starts=20, checkpoint_freq=0))["status"] == "completed"
+    out = capsys.readouterr().out.splitlines()
+    assert [line for line in out if line.startswith("updates")] == ["updates start now: step 20; steps/s and the ETA count from here"]
+    progress = {int(line.split()[1].split("/")[0]): line for line in out if line.startswith("step ") and " ETA " in line}
+    assert sorted(progress) == list(range(1, 31))
+    assert all(progress[s].endswith("ETA after the warm-up (updates start at step 20)") for s in range(1, 21))
+    assert not any("warm-up" in progress[s] for s in range(21, 31)) and restarts == [20]
+
+
 @pytest.mark.parametrize(
     "kind, position", [("bn", "after-linear"), ("bn", "before-linear"), ("brn", "after-linear"), ("ln", "after-linear")]
 )

@@ -436,6 +436,15 @@ def test_range_checks_accept_the_closed_bounds(flag):
         sac.check_args(sac.Args(**{"env_id": "Pendulum-v1", "total_timesteps": 1000, "learning_starts": 10, flag: value} | extra))
 
 
+def test_a_discrete_env_is_pointed_to_the_script_that_takes_it():
+    # bug caught: the refusal pointing to sdsac_mabn.py for any discrete env (CartPole), which sdsac_mabn.py refuses
+    # too: it takes Atari games only
+    with pytest.raises(sac.ConfigError, match=r"sdsac_mabn\.py trains on Atari games: --env-id ALE/<Game>-v5\)\.$"):
+        sac.check_args(sac.Args(env_id="CartPole-v1"))
+    sdsac = load_script("sdsac_mabn.py")
+    sdsac.check_args(sdsac.Args(env_id="ALE/Pong-v5"))
+
+
 CLI_REFUSED = [("--gamma", "1.5", "--gamma must be in [0, 1], got 1.5."), ("--tau", "0", "--tau must be in (0, 1], got 0.0.")]
 
 
