@@ -106,15 +106,17 @@ def eta_seconds(line: str) -> float:
 def test_progress_eta_follows_the_recent_rate_not_the_warm_up(monkeypatch):
     # bugs caught: steps per second (and so the ETA) averaged since the start, the warm-up's fast random steps in it
     # (Humanoid: 00:24:56 early on, 06:37:45 at 3 minutes, where 22 hours are left); restart() that keeps the steps
-    # before it; an ETA from the warm-up's random steps while no update has run
+    # before it; a rate since the restart that never forgets a slower or faster phase; an ETA from the warm-up's
+    # random steps while no update has run
     out, now = io.StringIO(), [0.0]
     monkeypatch.setattr(sac.time, "time", lambda: now[0])
     progress = sac.Progress(1_000_000, stream=out, every_s=5.0)
     progress.warmup_until = 5000
-    lines = {}
-    for t in range(1, 181):  # 470 random steps per second until step 5000, then 12.7 updates per second
+    lines, rate = {}, {}
+    for t in range(1, 481):  # 470 random steps per second until step 5000, then 12.7 updates per second, from 180 s 25
         now[0] = float(t)
-        step = 470 * t if 470 * t < 5000 else 5000 + round(12.7 * (t - 5000 / 470))
+        rate[t] = 12.7 if t <= 180 else 25.0
+        step = 470 * t if 470 * t < 5000 else 5000 + round(12.7 * (min(t, 180) - 5000 / 470) + 25.0 * max(t - 180, 0))
         if step >= 5000 and progress.warmup_until is not None:  # what the run does when updates start
             now[0] = 5000 / 470
             progress.restart(5000)
@@ -122,8 +124,8 @@ def test_progress_eta_follows_the_recent_rate_not_the_warm_up(monkeypatch):
         progress.step(step)
         lines[t] = (out.getvalue().splitlines() or [""])[-1]
     assert lines[5].endswith("ETA after the warm-up (updates start at step 5000)")
-    for t in (60, 180):
-        truth = (1_000_000 - int(lines[t].split()[1].split("/")[0])) / 12.7
+    for t in (60, 180, 480):
+        truth = (1_000_000 - int(lines[t].split()[1].split("/")[0])) / rate[t]
         assert eta_seconds(lines[t]) == pytest.approx(truth, rel=0.02), (t, lines[t])
 
 
