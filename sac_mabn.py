@@ -1340,7 +1340,7 @@ class Run:
         unit (DrQ-v2: a step of the agent is --action-repeat frames). Leaving the `with` block ends the run."""
         self.saved, self.generators, self.unit, self.every = saved, generators, unit, every
         if not self.resumed:
-            self.start_time = time.time()  # update SPS counts neither the warm-up nor evaluations
+            self.start_time = time.time()
         self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
         self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
         begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
@@ -1361,7 +1361,7 @@ class Run:
             return
         for step in range(self.summary["steps"] // every, last):
             if self.update_start is None and step * every >= args.learning_starts:
-                self.update_start = time.time()
+                self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
                 self.progress.restart(step * every)
                 self.progress.warmup_until = None
                 self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
@@ -1407,8 +1407,10 @@ class Run:
             due = steps % self.args.eval_freq < self.every or steps == last
         else:
             due = self.eval_pending
-        self.eval_start = time.time()
-        return due and self.summary["status"] == "running"
+        due = due and self.summary["status"] == "running"
+        if due:
+            self.eval_start = time.time()
+        return due
 
     def log_evaluation(self, result: dict[str, float]) -> None:
         """Log an evaluation at the step just done, unless a stop signal cut it short: then nothing is logged and a
@@ -1422,7 +1424,8 @@ class Run:
             self.writer.add_scalar(k, v, steps - self.every)
         ret = result["eval/episodic_return"]
         if not math.isfinite(ret):
-            return self.diverged(steps, "the evaluation return")
+            self.diverged(steps, "the evaluation return")
+            return
         self.summary["final_eval_return"] = ret
         self.summary["best_eval_return"] = max(ret, self.summary["best_eval_return"] or -math.inf)
         sps = int(steps / (time.time() - self.start_time))

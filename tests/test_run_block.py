@@ -156,6 +156,31 @@ def test_the_console_says_when_updates_start(tmp_path, monkeypatch, capsys):
     assert not any("warm-up" in progress[s] for s in range(21, 31)) and restarts == [20]
 
 
+def test_a_second_ctrl_c_mid_step_ends_the_run_with_its_summary(tmp_path, monkeypatch):
+    # bugs caught: the KeyboardInterrupt of a second Ctrl-C escaping main (no summary.json, a traceback), the run not
+    # marked interrupted, or the step under way counted as done
+    make_env = sac.make_env
+
+    def interrupted_at_step_25(*args, **kwargs):
+        env, steps = make_env(*args, **kwargs), []
+
+        def step(action, real=env.step):
+            steps.append(None)
+            if len(steps) == 25:
+                raise KeyboardInterrupt
+            return real(action)
+
+        env.step = step
+        return env
+
+    monkeypatch.setattr(sac, "make_env", interrupted_at_step_25)
+    monkeypatch.chdir(tmp_path)
+    tiny = dict(env_id="Pendulum-v1", batch_size=8, actor_hidden=(8,), critic_hidden=(8,), eval_freq=1000, eval_episodes=1)
+    summary = sac.main(sac.Args(**tiny, total_timesteps=40, learning_starts=20, checkpoint_freq=0))
+    assert summary["status"] == "interrupted" and summary["steps"] == 24 and summary["updates"] == 4
+    assert sac.json.loads((tmp_path / summary["run_dir"] / "summary.json").read_text())["steps"] == 24
+
+
 @pytest.mark.parametrize(
     "kind, position", [("bn", "after-linear"), ("bn", "before-linear"), ("brn", "after-linear"), ("ln", "after-linear")]
 )
