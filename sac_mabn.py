@@ -52,7 +52,7 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates compile)"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait for it)"""
     cudagraphs: bool = False
     """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it"""
     track: bool = False
