@@ -393,8 +393,7 @@ class PixelEnv:
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
 # Activations are kept feature-major, [members, features, batch], so that twin critics run as one
 # batched matmul and one batch norm over members*features normalizes every member's features over
-# the batch without a copy. A plain network is an ensemble of one. On a CPU this layout is also the
-# matmuls' fastest; the norm layers are written for it (benchmark/speed.py --profile).
+# the batch without a copy. A plain network is an ensemble of one.
 @dataclass(frozen=True)
 class NormConfig:
     kind: NormKind = "bn"
@@ -411,11 +410,10 @@ class NormConfig:
 class MemberBatchNorm(nn.BatchNorm1d):
     """torch.nn.BatchNorm1d on a [members, features, batch] tensor: statistics per member and feature.
 
-    BatchNorm1d's equations, written for speed on this layout (benchmark/speed.py --profile). T: normalize with the
-    batch mean and biased variance, then the affine, as one group norm with a group per feature (the same output and
-    gradient, through a CPU kernel 2-3x faster here than batch norm's, whose statistics loop is scalar); the running
-    mean and the unbiased running variance move by `momentum`, PyTorch's convention. E: batch norm's own
-    kernel with the running statistics (with autograd twice as fast here as folding them into a scale and shift).
+    BatchNorm1d's equations on this layout. T: normalize with the batch mean and biased variance, then the affine,
+    computed as one group norm with a group per feature (the same output and gradient, and faster on a CPU: README,
+    "Speed options"); the running mean and the unbiased running variance move by `momentum`, PyTorch's convention.
+    E: batch norm's own kernel with the running statistics.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -650,12 +648,11 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
 CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
-# 2: evaluations cut short by a stop signal (eval_due), the maze's visited cells, CrossQ's actions stored in [-1, 1]
-# 3: CrossQ's BatchRenorm num_batches_tracked counts the network's updates, no longer its training forwards
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
-    "compile", "cudagraphs",  # the same math as eager: floats round differently, as on another device
+    "compile",
+    "cudagraphs",  # the same math as eager: floats round differently, as on another device
     "track",
     "wandb_project_name",
     "wandb_entity",
@@ -770,11 +767,11 @@ def filled_part(t: torch.Tensor | np.ndarray, n: int) -> torch.Tensor:
     return t[:n].cpu() if t.is_cuda else torch.from_numpy(t.numpy()[:n])
 
 
-def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generators: dict, loop: dict) -> str:
+def save_checkpoint(run_dir: str, step: int, args: Args, saved: dict, generators: dict, loop: dict) -> str:
     """Write <run dir>/checkpoints/step_<step>.pt atomically: a temporary file in the same directory,
     fsync, rename. Only then is the oldest of three removed, so a kill at any point loses nothing.
 
-    objects: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
+    saved: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
     generators: name -> numpy Generators or RandomStates besides the global RNGs (the envs', the buffer's);
     loop: counters, clocks and last metrics, returned as they were by restore_checkpoint."""
     directory = os.path.join(run_dir, "checkpoints")
@@ -784,7 +781,7 @@ def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generato
         "script": os.path.basename(__file__),
         "config": asdict(args),
         "step": step,
-        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in objects.items()},
+        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in saved.items()},
         "rng": rng_state(generators),
         "loop": loop,
     }
@@ -803,9 +800,9 @@ def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generato
     return path
 
 
-def restore_checkpoint(ckpt: dict, objects: dict, generators: dict) -> dict:
-    """Load a checkpoint into the freshly built objects and RNGs; return its loop state."""
-    for name, obj in objects.items():
+def restore_checkpoint(ckpt: dict, saved: dict, generators: dict) -> dict:
+    """Load a checkpoint into the freshly built objects of `saved` and the RNGs; return its loop state."""
+    for name, obj in saved.items():
         if name not in ckpt["objects"]:
             continue  # the buffer of a --no-checkpoint-buffer run
         if isinstance(obj, torch.Tensor):
@@ -875,7 +872,7 @@ def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
     # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
-    # makes; the fill costs a pass over each allocation (1% of an update on the CPU)
+    # makes, at the cost of a pass over each allocation
     torch.utils.deterministic.fill_uninitialized_memory = False
     torch.backends.cudnn.deterministic = deterministic
     torch.backends.cudnn.benchmark = False
@@ -947,15 +944,21 @@ def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 
 class Progress:
     """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
-    the output is a file (SLURM logs). Each shows step/total, steps per second, the last episode's return and ETA."""
+    the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
+    ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
 
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None):
+    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
         self.stream = stream or sys.stdout
-        self.total, self.unit, self.tty = total, unit, self.stream.isatty()
+        self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
         self.every_s = 0.5 if self.tty else every_s
-        self.mark_time, self.mark_step = time.time(), start
-        self.shown = self.mark_time
+        self.marks = [(time.time(), start)]  # (time, step) of the lines shown, back to one at least window_s old
+        self.shown = self.marks[0][0]
         self.last_return: float | None = None
+        self.warmup_until: int | None = None  # while set, the ETA waits for the updates, which start at this step
+
+    def restart(self, step: int) -> None:
+        """Measure the rate from `step` on."""
+        self.marks = [(time.time(), step)]
 
     def step(self, step: int) -> None:
         """Call once per step: it only reads the clock, unless a line is due."""
@@ -965,12 +968,16 @@ class Progress:
             self.write(self.line(step, now), end="\r" if self.tty else "\n")
 
     def line(self, step: int, now: float) -> str:
-        sps = (step - self.mark_step) / max(now - self.mark_time, 1e-9)
-        if now - self.mark_time > 300:  # the rate over the last few minutes, not since the start
-            self.mark_time, self.mark_step = now, step
+        while len(self.marks) > 1 and now - self.marks[1][0] >= self.window_s:
+            self.marks.pop(0)
+        mark_time, mark_step = self.marks[0]
+        self.marks.append((now, step))
+        sps = (step - mark_step) / max(now - mark_time, 1e-9)
         eta = (self.total - step) / sps if sps > 0 else math.inf
         ret = "-" if self.last_return is None else f"{self.last_return:.1f}"
-        if not math.isfinite(eta):
+        if self.warmup_until is not None:
+            eta_text = f"after the warm-up (updates start at {self.unit} {self.warmup_until})"
+        elif not math.isfinite(eta):
             eta_text = "?"
         else:
             eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"

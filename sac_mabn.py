@@ -52,11 +52,9 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """run each update step's passes, losses and gradients as one torch.compile graph (the optimizer steps stay
-    eager); the first updates compile (a minute or more on a CPU), later ones never recompile"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait for it)"""
     cudagraphs: bool = False
-    """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it
-    (tensordict's CudaGraphModule, as in LeanRL); under brn, recording waits until --brn-warmup-steps have passed"""
+    """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it"""
     track: bool = False
     """log to Weights and Biases as well (needs `pip install wandb`)"""
     wandb_project_name: str = "ma-bn"
@@ -128,8 +126,7 @@ class Args:
     bn_eps: float | None = None
     """norm epsilon; default 1e-5 for bn, 1e-3 for brn"""
     brn_warmup_steps: int = 100_000
-    """training forwards of each BatchRenorm layer that behave as plain BN (crossq_mabn.py counts updates instead, as
-    CrossQ's code)"""
+    """training forwards of each BatchRenorm layer that behave as plain BN"""
     brn_rmax: float = 3.0
     """BatchRenorm's clip of r"""
     brn_dmax: float = 5.0
@@ -146,19 +143,436 @@ class Args:
     eval_episodes: int = 10
     """episodes per evaluation"""
     log_freq: int = 100
-    """steps between logged losses; also how often divergence is checked (the only host sync)"""
+    """steps between logged losses, which is also when divergence is checked"""
     checkpoint_freq: int = 100_000
-    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept; also one at the end); 0 = off.
-    SIGTERM (e.g. SLURM preemption) or SIGINT (Ctrl-C) at any time finishes the current step, writes a checkpoint,
-    sets summary.json's status to interrupted and exits with status 130"""
+    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept, and one at the end);
+    0 = off. SIGTERM or Ctrl-C finishes the step, writes a checkpoint and exits with status 130"""
     checkpoint_buffer: bool = True
-    """save the replay buffer's filled part in checkpoints; without it they are small, but a resumed run refills the
-    buffer (--learning-starts more steps of random actions) before it updates again"""
+    """save the replay buffer's filled part in checkpoints (without it, a resumed run refills the buffer first)"""
     resume: str | None = None
-    """continue a run, in its run directory, from a checkpoint file or a run directory's newest checkpoint: networks,
-    optimizers, buffer, RNGs, counters and logs go on as saved, but the environment restarts from a reset (an env's
-    internal state cannot in general be saved). Flags left at their defaults take the run's values; changing one that
-    shapes the run (env, sizes, norms, modes, ...) is refused"""
+    """continue a run in its run directory, from a checkpoint file or the directory's newest one (the environment
+    restarts from a reset); flags left out take the run's values, and a changed flag that shapes the run is refused"""
+
+
+def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
+    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
+    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+
+
+def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
+    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
+    if video_dir:
+        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
+    env = gym.wrappers.RecordEpisodeStatistics(env)
+    env.action_space.seed(seed)
+    return env
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy, scaled to the action bounds. By default CleanRL's: log-std tanh-squashed into
+    [-5, 2], log pi of the scaled action. The authors' SBX actor clips the log-std to [-20, 2] and takes log pi of the
+    tanh output in [-1, 1] (--log-std-bounds -20 2 --log-std-clip --log-prob sbx)."""
+
+    def __init__(
+        self,
+        env: gym.Env,
+        hidden: tuple[int, ...],
+        norm: "NormConfig",
+        log_std_bounds: tuple[float, float] = (-5.0, 2.0),
+        log_std_clip: bool = False,
+        log_prob: str = "cleanrl",
+    ):
+        super().__init__()
+        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
+        self.net = MLP(obs_dim, hidden, 2 * act_dim, norm)
+        high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
+        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
+        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
+        self.log_std_bounds, self.log_std_clip, self.unit_log_prob = log_std_bounds, log_std_clip, log_prob == "sbx"
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
+        low, high = self.log_std_bounds
+        if self.log_std_clip:
+            return mean, log_std.clamp(low, high)
+        return mean, low + 0.5 * (high - low) * (torch.tanh(log_std) + 1)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterized action and its log-probability (with the tanh correction); the noise from `generator`
+        when given (the Q-bias estimate's own), else from torch's global RNG (training and acting)."""
+        mean, log_std = self(obs)
+        if generator is None:
+            noise = torch.randn_like(mean)
+        else:
+            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        u = mean + log_std.exp() * noise
+        y = torch.tanh(u)
+        log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)
+        if self.unit_log_prob:  # log(1 - tanh(u)^2), written so that it stays finite where tanh saturates
+            log_prob = log_prob - 2 * (math.log(2) - u - nn.functional.softplus(-2 * u))
+        else:
+            log_prob = log_prob - torch.log(self.action_scale * (1 - y.square()) + 1e-6)
+        return y * self.action_scale + self.action_bias, log_prob.sum(-1)
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0]) * self.action_scale + self.action_bias
+
+
+class TwinCritic(nn.Module):
+    """Q1 and Q2 as one ensemble of two MLPs: (s, a) -> [2, B]."""
+
+    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
+        self.net = MLP(in_dim, hidden, 1, norm, members=2)
+        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, actions], dim=1))[..., 0]
+
+    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
+        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
+        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        x = torch.cat([obs, actions], dim=1)
+        if letter == "T":
+            return self.net.with_batch_stats(x, self.critic_i_batch)[..., 0]
+        set_mode(self, "E")
+        return self.net(x)[..., 0]
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    terminations: torch.Tensor
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions on the training device; sampling never leaves the device."""
+
+    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.size, self.pos, self.full, self.device = size, 0, False, device
+        self.obs = torch.empty(size, obs_dim, device=device)
+        self.next_obs = torch.empty(size, obs_dim, device=device)
+        self.actions = torch.empty(size, act_dim, device=device)
+        self.rewards = torch.empty(size, device=device)
+        self.terminations = torch.empty(size, device=device)
+
+    def __len__(self) -> int:
+        return self.size if self.full else self.pos
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
+        i = self.pos
+        self.obs[i] = torch.as_tensor(obs.ravel())
+        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
+        self.actions[i] = torch.as_tensor(action.ravel())
+        self.rewards[i] = float(reward)
+        self.terminations[i] = float(terminated)
+        self.pos = (i + 1) % self.size
+        self.full = self.full or self.pos == 0
+
+    def state_dict(self) -> dict:
+        """The filled part only."""
+        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
+        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pos, self.full = state["pos"], state["full"]
+        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
+            getattr(self, k)[: len(state[k])] = state[k]
+
+    def sample(self, n: int) -> Batch:
+        idx = torch.randint(len(self), (n,), device=self.device)
+        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
+
+
+def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr, foreach=True)
+    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
+    capturable = args.cudagraphs and torch.cuda.is_available()
+    return torch.optim.Adam(params, lr=lr, betas=(args.adam_beta1, 0.999), fused=True, capturable=capturable)
+
+
+def norm_config(args: Args, kind: NormKind) -> "NormConfig":
+    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+
+
+class Nets(NamedTuple):
+    actor: Actor
+    qf: TwinCritic  # the twin critics Q1, Q2
+    qf_target: TwinCritic | None  # None under --crossq-style: Critic-III runs on qf
+
+
+class Temperature(NamedTuple):
+    log_alpha: torch.Tensor  # what the temperature loss trains
+    alpha: torch.Tensor  # exp(log_alpha), a device tensor refreshed after each temperature step
+    target_entropy: float
+
+
+class Optimizers(NamedTuple):
+    actor: torch.optim.Optimizer
+    qf: torch.optim.Optimizer
+    alpha: torch.optim.Optimizer | None  # None without --autotune
+
+
+def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -> dict[str, torch.Tensor]:
+    """The critic update's passes (Actor-II, Critic-III, Critic-II), its loss and the loss's gradients."""
+    actor, qf, qf_target = nets
+    with torch.no_grad():
+        # Actor-II: the current policy's next action
+        set_mode(actor, args.actor_modes[1])
+        next_actions, next_log_pi = actor.sample(data.next_obs)
+    if qf_target is None and args.critic_modes[1:] == "TT":
+        # Critic-II and Critic-III as one T pass over [(s_t, a_t); (s_{t+1}, a_{t+1})] (CrossQ's joint pass): both
+        # halves are normalized with the statistics of the whole batch, and the running statistics move once
+        set_mode(qf, "T")
+        q_both = qf(torch.cat([data.obs, data.next_obs]), torch.cat([data.actions, next_actions]))
+        q, q_next = q_both[:, : len(data.obs)], q_both[:, len(data.obs) :].detach()
+    else:
+        with torch.no_grad():
+            # Critic-III: the target critics (the online ones under --crossq-style) on (s_{t+1}, a_{t+1})
+            critic_iii = qf if qf_target is None else qf_target
+            set_mode(critic_iii, args.critic_modes[2])
+            q_next = critic_iii(data.next_obs, next_actions)
+        # Critic-II: both critics regress on the buffer's (s_t, a_t)
+        set_mode(qf, args.critic_modes[1])
+        q = qf(data.obs, data.actions)
+    # soft target y = r + gamma * (1 - done) * (min_k Q_k(s', a') - alpha log pi)
+    target = data.rewards + args.gamma * (1 - data.terminations) * (q_next.min(0).values - alpha * next_log_pi)
+    qf_loss = (q - target).square().mean(1).sum()
+    qf_loss.backward(inputs=list(qf.parameters()))
+    # losses/qf_loss is the summed loss that is minimized (CleanRL logs half of it), qf_values the mean over both critics
+    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
+
+
+def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature: Temperature, args: Args) -> dict[str, torch.Tensor]:
+    """The actor update's passes (Actor-I, Critic-I), the actor and temperature losses and their gradients."""
+    actor, qf = nets.actor, nets.qf
+    log_alpha, alpha, target_entropy = temperature
+    # Actor-I: a'_t ~ pi(s_t), reparameterized
+    set_mode(actor, args.actor_modes[0])
+    pi, log_pi = actor.sample(data.obs)
+    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only
+    # shape the batch statistics. Only the actor's parameters get gradients (backward(inputs=...)),
+    # so autograd skips the critic's weight gradients.
+    set_mode(qf, args.critic_modes[0])
+    obs, actions = data.obs, pi
+    if buffer_x is not None:
+        obs, actions = torch.cat([obs, buffer_x.obs]), torch.cat([pi, buffer_x.actions])
+    q_pi = qf(obs, actions)[:, : len(pi)].min(0).values
+    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
+    actor_loss = (alpha * log_pi - q_pi).mean()
+    metrics = {
+        "losses/actor_loss": actor_loss.detach(),
+        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
+        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
+        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
+    }
+    if not args.autotune:
+        actor_loss.backward(inputs=list(actor.parameters()))
+        return metrics
+    # the temperature loss reuses Actor-I's log-probabilities (detached): no second actor pass, which would move
+    # the actor's running statistics again (CleanRL draws fresh ones from the updated actor). The two losses share
+    # no parameter, so one backward of their sum gives each its own gradients.
+    alpha_loss = -(log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
+    (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
+    return metrics | {"losses/alpha_loss": alpha_loss.detach()}
+
+
+def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, args: Args, backend: str = "inductor"):
+    """The two update steps main calls, update_critic(data) and update_actor(data, buffer_x): each zeroes the
+    gradients, computes them and steps its optimizers. The one place where --compile and --cudagraphs act: under
+    --compile each step's gradients function is one torch.compile graph, and the optimizers step eagerly around it
+    (dynamo cannot trace them without a graph break); under --cudagraphs each whole step is a CUDA graph, recorded on
+    its tenth call and replayed after that. backend: torch.compile's (the tests compile with lighter ones)."""
+    critic_grads, actor_grads = critic_gradients, actor_gradients
+    if args.compile:
+        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+
+    def update_critic(data: Batch) -> dict[str, torch.Tensor]:
+        optimizers.qf.zero_grad(set_to_none=True)
+        metrics = critic_grads(data, nets, temperature.alpha, args)
+        optimizers.qf.step()
+        return metrics
+
+    def update_actor(data: Batch, buffer_x: Batch | None) -> dict[str, torch.Tensor]:
+        optimizers.actor.zero_grad(set_to_none=True)
+        if optimizers.alpha is not None:
+            optimizers.alpha.zero_grad(set_to_none=True)
+        metrics = actor_grads(data, buffer_x, nets, temperature, args)
+        optimizers.actor.step()
+        if optimizers.alpha is not None:
+            optimizers.alpha.step()
+            temperature.alpha.copy_(temperature.log_alpha.detach().exp())
+        return metrics
+
+    if args.cudagraphs:
+        from tensordict.nn import CudaGraphModule
+
+        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
+        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
+        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
+        update_critic, update_actor = CudaGraphModule(update_critic, warmup=warmup), CudaGraphModule(update_actor, warmup=warmup)
+    return update_critic, update_actor
+
+
+def compile_gradients(gradients, backend: str = "inductor"):
+    """A gradients function under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each
+    backward traced into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an
+    integer input rather than a constant to recompile on."""
+    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
+    options = {"fallback_random": True} if backend == "inductor" else None
+    compiled = torch.compile(gradients, fullgraph=True, backend=backend, options=options)
+    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
+
+
+@torch.no_grad()
+def evaluate(actor: Actor, env: gym.Env, episodes: int, device: torch.device, stop: "StopSignals | None" = None) -> dict[str, float]:
+    """Deterministic episodes, every network in E mode: their mean return. A stop signal ends the evaluation at the
+    next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
+    set_mode(actor, "E")
+    episode_returns = []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        ret, done = 0.0, False
+        while not done:
+            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            ret += float(reward)
+            done = terminated or truncated
+        episode_returns.append(ret)
+        if stop is not None and stop.received:
+            break
+    return {"eval/episodic_return": float(np.mean(episode_returns))}
+
+
+@torch.no_grad()
+def estimate_soft_q_bias(
+    actor: Actor, qf: TwinCritic, env: gym.Env, alpha: float, step: int, args: Args, device: torch.device, stop: "StopSignals | None" = None
+) -> dict[str, float]:
+    """REDQ's Q bias of the soft critic at an evaluation, with the authors' returns (soft_returns' same_step: r_t paired
+    with a_t's own bonus, as their port; REDQ's G_t holds a_{t+1}'s on): stochastic episodes on an env
+    of its own, the actor in E as in acting, until SOFT_Q_BIAS_STATES states; the bonus -alpha log pi with the current
+    alpha (as theirs); Q the mean over both critics (REDQ's) as Critic-I computes it (E: running statistics; T: the last
+    Critic-I batch's; the authors' callback always runs the critic in eval mode). The env's reset and the actions'
+    noise are seeded from (--seed, step): the estimate draws no training random number, and a resumed run (which
+    repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs. {} while Critic-I is T and
+    has not run yet, or after a stop signal, which also ends it at the next episode's end (the evaluation is then discarded)."""
+    if (args.critic_modes[0] == "T" and qf.critic_i_batch is None) or (stop is not None and stop.received):
+        return {}
+    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
+    generator = torch.Generator(device).manual_seed(noise_seed)
+    set_mode(actor, "E")
+    all_obs, all_actions, all_g, n = [], [], [], 0
+    while n < SOFT_Q_BIAS_STATES:
+        obs, _ = env.reset(seed=env_seed if n == 0 else None)
+        rewards, log_pis, done = [], [], False
+        while not done:
+            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], generator)
+            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
+                all_obs.append(obs.ravel())
+                all_actions.append(action[0])
+            obs, reward, terminated, truncated, _ = env.step(action[0].cpu().numpy())
+            rewards.append(float(reward))
+            log_pis.append(log_pi)
+            done = terminated or truncated
+        bonuses = (-alpha * torch.cat(log_pis)).cpu().numpy()
+        all_g.append(soft_returns(rewards, bonuses, args.gamma, same_step=True)[:SOFT_Q_BIAS_CUTOFF])
+        n += len(all_g[-1])
+        if stop is not None and stop.received:
+            return {}
+    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
+    q = qf.critic_i_q(obs, torch.stack(all_actions), args.critic_modes[0]).mean(0)
+    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
+
+
+def main(args: Args) -> dict:
+    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
+    run = Run(args)  # --resume, check_args, the run directory and TensorBoard, seeding (the pasted run block, below)
+    args, device = run.args, run.device  # under --resume the resumed run's flags
+
+    env = make_env(args.env_id, args.seed)
+    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL's sac_continuous_action has no
+    # evaluation (nor a cleanrl_utils/evals entry). Kept: another seed would change every archived evaluation
+    eval_env = make_env(args.env_id, args.seed + 10_000, run.video_dir, args.eval_episodes)
+    bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
+
+    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm), args.log_std_bounds, args.log_std_clip, args.log_prob)
+    actor = actor.to(device)
+    qf = TwinCritic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
+    qf_target = None if args.crossq_style else copy.deepcopy(qf).requires_grad_(False)
+    nets = Nets(actor, qf, qf_target)
+    # CleanRL's tuned temperature starts at log alpha = 0 (alpha = 1); --alpha is the fixed value without --autotune
+    log_alpha = torch.tensor(0.0 if args.autotune else math.log(args.alpha), device=device, requires_grad=True)
+    temperature = Temperature(log_alpha, log_alpha.detach().exp(), target_entropy=-float(math.prod(env.action_space.shape)))
+    capturable = args.cudagraphs and torch.cuda.is_available()  # see make_optimizer
+    optimizers = Optimizers(
+        actor=make_optimizer(actor.parameters(), args, args.policy_lr),
+        qf=make_optimizer(qf.parameters(), args, args.q_lr),
+        alpha=torch.optim.Adam([log_alpha], lr=args.q_lr, capturable=capturable) if args.autotune else None,
+    )
+    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+    update_critic, update_actor = update_steps(nets, optimizers, temperature, args)  # eager, --compile or --cudagraphs
+
+    saved = {"actor": actor, "qf": qf, "q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}  # what a checkpoint holds
+    saved |= {"qf_target": qf_target} if qf_target is not None else {}
+    saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha} | ({"alpha_optimizer": optimizers.alpha} if args.autotune else {})
+    saved |= {"buffer": rb}
+    run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
+    obs, _ = env.reset(seed=None if run.resumed else args.seed)  # a resumed env's RNG goes on as saved; its episode restarts
+    metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
+
+    def evaluation() -> dict[str, float]:
+        result = evaluate(actor, eval_env, args.eval_episodes, device, run.stop)
+        alpha = temperature.alpha.item()
+        return result | estimate_soft_q_bias(actor, qf, bias_env, alpha, run.summary["steps"], args, device, run.stop)
+
+    with run.start(saved, env_generators(env, eval_env)):
+        if run.evaluation_due():  # a resumed run first repeats an evaluation that a stop signal cut short
+            run.log_evaluation(evaluation())
+        for global_step in run.steps():
+            # ALGO LOGIC: acting (acting never updates running statistics)
+            if global_step < args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                set_mode(actor, "E")
+                with torch.no_grad():
+                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+                action = action[0].cpu().numpy()
+
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            if "episode" in info:
+                run.log_episode(global_step, info["episode"]["r"], info["episode"]["l"])
+            # a truncated step stores its real next observation and bootstraps through it
+            rb.add(obs, action, reward, next_obs, terminated)
+            obs = env.reset()[0] if terminated or truncated else next_obs
+
+            # ALGO LOGIC: training (from step learning_starts on; CleanRL's `>` starts one step later)
+            if global_step >= args.learning_starts:
+                data = rb.sample(args.batch_size)
+                metrics |= update_critic(data)
+                if global_step % args.policy_frequency == 0:
+                    for _ in range(args.policy_frequency):
+                        buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                        metrics |= update_actor(data, buffer_x)
+                if qf_target is not None and global_step % args.target_network_frequency == 0:
+                    update_target(qf, qf_target, args.tau, args.target_norm_stats)
+                run.summary["updates"] += 1
+                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
+                    run.log_metrics(global_step, metrics | {"losses/alpha": temperature.alpha})
+
+            if run.evaluation_due():  # every --eval-freq steps, and after the last
+                run.log_evaluation(evaluation())
+
+    if args.save_model:
+        model = {"actor": actor.state_dict(), "qf": qf.state_dict(), "log_alpha": log_alpha.detach()}
+        torch.save(model | ({"qf_target": qf_target.state_dict()} if qf_target is not None else {}), os.path.join(run.dir, "model.pt"))
+    for e in (env, eval_env, bias_env):
+        e.close()
+    return run.summary
 
 
 class ConfigError(ValueError):
@@ -239,30 +653,30 @@ def check_args(args: Args) -> None:
     probe.close()
     if not isinstance(space, gym.spaces.Box):
         raise ConfigError(
-            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (sdsac_mabn.py handles discrete ones)."
+            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (for discrete actions, sdsac_mabn.py trains on Atari games: --env-id ALE/<Game>-v5)."
+        )
+    if args.cudagraphs and not args.compile:
+        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        print(
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            file=sys.stderr,
         )
 
 
-def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
-    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+def package_versions() -> dict[str, str]:
+    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
 
 
-def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
-    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
-    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
-    if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
-    env = gym.wrappers.RecordEpisodeStatistics(env)
-    env.action_space.seed(seed)
-    return env
+# ---- everything below is pasted verbatim in every script ----
 
 
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
 # Activations are kept feature-major, [members, features, batch], so that twin critics run as one
 # batched matmul and one batch norm over members*features normalizes every member's features over
-# the batch without a copy. A plain network is an ensemble of one. On a CPU this layout is also the
-# matmuls' fastest; the norm layers are written for it (benchmark/speed.py --profile).
+# the batch without a copy. A plain network is an ensemble of one.
 @dataclass(frozen=True)
 class NormConfig:
     kind: NormKind = "bn"
@@ -279,11 +693,10 @@ class NormConfig:
 class MemberBatchNorm(nn.BatchNorm1d):
     """torch.nn.BatchNorm1d on a [members, features, batch] tensor: statistics per member and feature.
 
-    BatchNorm1d's equations, written for speed on this layout (benchmark/speed.py --profile). T: normalize with the
-    batch mean and biased variance, then the affine, as one group norm with a group per feature (the same output and
-    gradient, through a CPU kernel 2-3x faster here than batch norm's, whose statistics loop is scalar); the running
-    mean and the unbiased running variance move by `momentum`, PyTorch's convention. E: batch norm's own
-    kernel with the running statistics (with autograd twice as fast here as folding them into a scale and shift).
+    BatchNorm1d's equations on this layout. T: normalize with the batch mean and biased variance, then the affine,
+    computed as one group norm with a group per feature (the same output and gradient, and faster on a CPU: README,
+    "Speed options"); the running mean and the unbiased running variance move by `momentum`, PyTorch's convention.
+    E: batch norm's own kernel with the running statistics.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -518,12 +931,11 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
 CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
-# 2: evaluations cut short by a stop signal (eval_due), the maze's visited cells, CrossQ's actions stored in [-1, 1]
-# 3: CrossQ's BatchRenorm num_batches_tracked counts the network's updates, no longer its training forwards
 RESUMABLE_FLAGS = (
     "total_timesteps",
     "cuda",
-    "compile", "cudagraphs",  # the same math as eager: floats round differently, as on another device
+    "compile",
+    "cudagraphs",  # the same math as eager: floats round differently, as on another device
     "track",
     "wandb_project_name",
     "wandb_entity",
@@ -638,11 +1050,11 @@ def filled_part(t: torch.Tensor | np.ndarray, n: int) -> torch.Tensor:
     return t[:n].cpu() if t.is_cuda else torch.from_numpy(t.numpy()[:n])
 
 
-def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generators: dict, loop: dict) -> str:
+def save_checkpoint(run_dir: str, step: int, args: Args, saved: dict, generators: dict, loop: dict) -> str:
     """Write <run dir>/checkpoints/step_<step>.pt atomically: a temporary file in the same directory,
     fsync, rename. Only then is the oldest of three removed, so a kill at any point loses nothing.
 
-    objects: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
+    saved: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
     generators: name -> numpy Generators or RandomStates besides the global RNGs (the envs', the buffer's);
     loop: counters, clocks and last metrics, returned as they were by restore_checkpoint."""
     directory = os.path.join(run_dir, "checkpoints")
@@ -652,7 +1064,7 @@ def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generato
         "script": os.path.basename(__file__),
         "config": asdict(args),
         "step": step,
-        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in objects.items()},
+        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in saved.items()},
         "rng": rng_state(generators),
         "loop": loop,
     }
@@ -671,9 +1083,9 @@ def save_checkpoint(run_dir: str, step: int, args: Args, objects: dict, generato
     return path
 
 
-def restore_checkpoint(ckpt: dict, objects: dict, generators: dict) -> dict:
-    """Load a checkpoint into the freshly built objects and RNGs; return its loop state."""
-    for name, obj in objects.items():
+def restore_checkpoint(ckpt: dict, saved: dict, generators: dict) -> dict:
+    """Load a checkpoint into the freshly built objects of `saved` and the RNGs; return its loop state."""
+    for name, obj in saved.items():
         if name not in ckpt["objects"]:
             continue  # the buffer of a --no-checkpoint-buffer run
         if isinstance(obj, torch.Tensor):
@@ -743,7 +1155,7 @@ def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
     # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
-    # makes; the fill costs a pass over each allocation (1% of an update on the CPU)
+    # makes, at the cost of a pass over each allocation
     torch.utils.deterministic.fill_uninitialized_memory = False
     torch.backends.cudnn.deterministic = deterministic
     torch.backends.cudnn.benchmark = False
@@ -815,15 +1227,21 @@ def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 
 class Progress:
     """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
-    the output is a file (SLURM logs). Each shows step/total, steps per second, the last episode's return and ETA."""
+    the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
+    ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
 
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None):
+    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
         self.stream = stream or sys.stdout
-        self.total, self.unit, self.tty = total, unit, self.stream.isatty()
+        self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
         self.every_s = 0.5 if self.tty else every_s
-        self.mark_time, self.mark_step = time.time(), start
-        self.shown = self.mark_time
+        self.marks = [(time.time(), start)]  # (time, step) of the lines shown, back to one at least window_s old
+        self.shown = self.marks[0][0]
         self.last_return: float | None = None
+        self.warmup_until: int | None = None  # while set, the ETA waits for the updates, which start at this step
+
+    def restart(self, step: int) -> None:
+        """Measure the rate from `step` on."""
+        self.marks = [(time.time(), step)]
 
     def step(self, step: int) -> None:
         """Call once per step: it only reads the clock, unless a line is due."""
@@ -833,12 +1251,16 @@ class Progress:
             self.write(self.line(step, now), end="\r" if self.tty else "\n")
 
     def line(self, step: int, now: float) -> str:
-        sps = (step - self.mark_step) / max(now - self.mark_time, 1e-9)
-        if now - self.mark_time > 300:  # the rate over the last few minutes, not since the start
-            self.mark_time, self.mark_step = now, step
+        while len(self.marks) > 1 and now - self.marks[1][0] >= self.window_s:
+            self.marks.pop(0)
+        mark_time, mark_step = self.marks[0]
+        self.marks.append((now, step))
+        sps = (step - mark_step) / max(now - mark_time, 1e-9)
         eta = (self.total - step) / sps if sps > 0 else math.inf
         ret = "-" if self.last_return is None else f"{self.last_return:.1f}"
-        if not math.isfinite(eta):
+        if self.warmup_until is not None:
+            eta_text = f"after the warm-up (updates start at {self.unit} {self.warmup_until})"
+        elif not math.isfinite(eta):
             eta_text = "?"
         else:
             eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
@@ -855,545 +1277,189 @@ class Progress:
 # ---- end of pasted block: run setup and console ----
 
 
-class Actor(nn.Module):
-    """Tanh-squashed Gaussian policy, scaled to the action bounds. By default CleanRL's: log-std tanh-squashed into
-    [-5, 2], log pi of the scaled action. The authors' SBX actor clips the log-std to [-20, 2] and takes log pi of the
-    tanh output in [-1, 1] (--log-std-bounds -20 2 --log-std-clip --log-prob sbx)."""
+# ---- pasted block: run (identical in every script) ----
+# Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
+# built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
+# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it. It calls the script's own
+# check_args and package_versions.
+class Run:
+    """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
+    console, stop signals, divergence, and when to evaluate and to write checkpoints."""
 
-    def __init__(
-        self,
-        env: gym.Env,
-        hidden: tuple[int, ...],
-        norm: NormConfig,
-        log_std_bounds: tuple[float, float] = (-5.0, 2.0),
-        log_std_clip: bool = False,
-        log_prob: str = "cleanrl",
-    ):
-        super().__init__()
-        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
-        self.net = MLP(obs_dim, hidden, 2 * act_dim, norm)
-        high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
-        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
-        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
-        self.log_std_bounds, self.log_std_clip, self.unit_log_prob = log_std_bounds, log_std_clip, log_prob == "sbx"
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
-        low, high = self.log_std_bounds
-        if self.log_std_clip:
-            return mean, log_std.clamp(low, high)
-        return mean, low + 0.5 * (high - low) * (torch.tanh(log_std) + 1)
-
-    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterized action and its log-probability (with the tanh correction); the noise from `generator`
-        when given (the Q-bias estimate's own), else from torch's global RNG (training and acting)."""
-        mean, log_std = self(obs)
-        if generator is None:
-            noise = torch.randn_like(mean)
-        else:
-            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-        u = mean + log_std.exp() * noise
-        y = torch.tanh(u)
-        log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi)
-        if self.unit_log_prob:  # log(1 - tanh(u)^2), written so that it stays finite where tanh saturates
-            log_prob = log_prob - 2 * (math.log(2) - u - nn.functional.softplus(-2 * u))
-        else:
-            log_prob = log_prob - torch.log(self.action_scale * (1 - y.square()) + 1e-6)
-        return y * self.action_scale + self.action_bias, log_prob.sum(-1)
-
-    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self(obs)[0]) * self.action_scale + self.action_bias
-
-
-class TwinCritic(nn.Module):
-    """Q1 and Q2 as one ensemble of two MLPs: (s, a) -> [2, B]."""
-
-    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
-        self.net = MLP(in_dim, hidden, 1, norm, members=2)
-        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
-
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, actions], dim=1))[..., 0]
-
-    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
-        x = torch.cat([obs, actions], dim=1)
-        if letter == "T":
-            return self.net.with_batch_stats(x, self.critic_i_batch)[..., 0]
-        set_mode(self, "E")
-        return self.net(x)[..., 0]
-
-
-class Batch(NamedTuple):
-    obs: torch.Tensor
-    actions: torch.Tensor
-    rewards: torch.Tensor
-    next_obs: torch.Tensor
-    terminations: torch.Tensor
-
-
-class ReplayBuffer:
-    """A ring buffer of transitions on the training device; sampling never leaves the device."""
-
-    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.size, self.pos, self.full, self.device = size, 0, False, device
-        self.obs = torch.empty(size, obs_dim, device=device)
-        self.next_obs = torch.empty(size, obs_dim, device=device)
-        self.actions = torch.empty(size, act_dim, device=device)
-        self.rewards = torch.empty(size, device=device)
-        self.terminations = torch.empty(size, device=device)
-
-    def __len__(self) -> int:
-        return self.size if self.full else self.pos
-
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
-        i = self.pos
-        self.obs[i] = torch.as_tensor(obs.ravel())
-        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
-        self.actions[i] = torch.as_tensor(action.ravel())
-        self.rewards[i] = float(reward)
-        self.terminations[i] = float(terminated)
-        self.pos = (i + 1) % self.size
-        self.full = self.full or self.pos == 0
-
-    def state_dict(self) -> dict:
-        """The filled part only."""
-        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
-        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.pos, self.full = state["pos"], state["full"]
-        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
-            getattr(self, k)[: len(state[k])] = state[k]
-
-    def sample(self, n: int) -> Batch:
-        idx = torch.randint(len(self), (n,), device=self.device)
-        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
-
-
-def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
-    if args.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=lr, foreach=True)
-    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
-    capturable = args.cudagraphs and torch.cuda.is_available()
-    return torch.optim.Adam(params, lr=lr, betas=(args.adam_beta1, 0.999), fused=True, capturable=capturable)
-
-
-def critic_passes(
-    data: Batch, actor: Actor, qf: TwinCritic, qf_target: TwinCritic | None, alpha: torch.Tensor, args: Args
-) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic).
-    Without a target critic (--crossq-style, qf_target None) Critic-III runs on the online critics."""
-    with torch.no_grad():
-        # Actor-II: the current policy's next action
-        set_mode(actor, args.actor_modes[1])
-        next_actions, next_log_pi = actor.sample(data.next_obs)
-    if qf_target is None and args.critic_modes[1:] == "TT":
-        # Critic-II and Critic-III as one T pass over [(s_t, a_t); (s_{t+1}, a_{t+1})] (CrossQ's joint pass): both
-        # halves are normalized with the statistics of the whole batch, and the running statistics move once
-        set_mode(qf, "T")
-        q_both = qf(torch.cat([data.obs, data.next_obs]), torch.cat([data.actions, next_actions]))
-        q, q_next = q_both[:, : len(data.obs)], q_both[:, len(data.obs) :].detach()
-    else:
-        with torch.no_grad():
-            # Critic-III: the target critics (the online ones under --crossq-style) on (s_{t+1}, a_{t+1})
-            critic_iii = qf if qf_target is None else qf_target
-            set_mode(critic_iii, args.critic_modes[2])
-            q_next = critic_iii(data.next_obs, next_actions)
-        # Critic-II: both critics regress on the buffer's (s_t, a_t)
-        set_mode(qf, args.critic_modes[1])
-        q = qf(data.obs, data.actions)
-    # soft target y = r + gamma * (1 - done) * (min_k Q_k(s', a') - alpha log pi)
-    target = data.rewards + args.gamma * (1 - data.terminations) * (q_next.min(0).values - alpha * next_log_pi)
-    qf_loss = (q - target).square().mean(1).sum()
-    qf_loss.backward(inputs=list(qf.parameters()))
-    # losses/qf_loss is the summed loss that is minimized (CleanRL logs half of it), qf_values the mean over both critics
-    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
-
-
-def update_critic(
-    data: Batch,
-    actor: Actor,
-    qf: TwinCritic,
-    qf_target: TwinCritic | None,
-    alpha: torch.Tensor,
-    q_optimizer: torch.optim.Optimizer,
-    args: Args,
-    passes=critic_passes,
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, actor, qf, qf_target, alpha, args)
-    q_optimizer.step()
-    return metrics
-
-
-def actor_passes(
-    data: Batch,
-    mix: Batch | None,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    target_entropy: float,
-    tune_alpha: bool,
-    args: Args,
-) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its losses and their gradients: under --compile, one graph (see update_critic)."""
-    # Actor-I: a'_t ~ pi(s_t), reparameterized
-    set_mode(actor, args.actor_modes[0])
-    pi, log_pi = actor.sample(data.obs)
-    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only
-    # shape the batch statistics. Only the actor's parameters get gradients (backward(inputs=...)),
-    # so autograd skips the critic's weight gradients.
-    set_mode(qf, args.critic_modes[0])
-    obs, actions = data.obs, pi
-    if mix is not None:
-        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
-    q_pi = qf(obs, actions)[:, : len(pi)].min(0).values
-    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
-    actor_loss = (alpha * log_pi - q_pi).mean()
-    metrics = {
-        "losses/actor_loss": actor_loss.detach(),
-        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
-        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
-        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
-    }
-    if not tune_alpha:
-        actor_loss.backward(inputs=list(actor.parameters()))
-        return metrics
-    # the temperature loss reuses Actor-I's log-probabilities (detached): no second actor pass, which would move
-    # the actor's running statistics again (CleanRL draws fresh ones from the updated actor). The two losses share
-    # no parameter, so one backward of their sum gives each its own gradients.
-    alpha_loss = -(log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
-    (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
-    return metrics | {"losses/alpha_loss": alpha_loss.detach()}
-
-
-def update_actor(
-    data: Batch,
-    mix: Batch | None,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    actor_optimizer: torch.optim.Optimizer,
-    alpha_optimizer: torch.optim.Optimizer | None,
-    target_entropy: float,
-    args: Args,
-    passes=actor_passes,
-) -> dict[str, torch.Tensor]:
-    """One actor step (and temperature step), the optimizers eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    if alpha_optimizer is not None:
-        alpha_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
-    actor_optimizer.step()
-    if alpha_optimizer is not None:
-        alpha_optimizer.step()
-        alpha.copy_(log_alpha.detach().exp())
-    return metrics
-
-
-@torch.no_grad()
-def evaluate(actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None) -> dict[str, float]:
-    """Deterministic episodes, every network in E mode: their mean return. A stop signal ends the evaluation at the
-    next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
-    set_mode(actor, "E")
-    episode_returns = []
-    for _ in range(args.eval_episodes):
-        obs, _ = env.reset()
-        ret, done = 0.0, False
-        while not done:
-            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
-            obs, reward, terminated, truncated, _ = env.step(action)
-            ret += float(reward)
-            done = terminated or truncated
-        episode_returns.append(ret)
-        if stop is not None and stop.received:
-            break
-    return {"eval/episodic_return": float(np.mean(episode_returns))}
-
-
-@torch.no_grad()
-def estimate_soft_q_bias(
-    actor: Actor, qf: TwinCritic, env: gym.Env, alpha: float, step: int, args: Args, device: torch.device, stop: StopSignals | None = None
-) -> dict[str, float]:
-    """REDQ's Q bias of the soft critic at an evaluation, with the authors' returns (soft_returns' same_step: r_t paired
-    with a_t's own bonus, as their port; REDQ's G_t holds a_{t+1}'s on): stochastic episodes on an env
-    of its own, the actor in E as in acting, until SOFT_Q_BIAS_STATES states; the bonus -alpha log pi with the current
-    alpha (as theirs); Q the mean over both critics (REDQ's) as Critic-I computes it (E: running statistics; T: the last
-    Critic-I batch's; the authors' callback always runs the critic in eval mode). The env's reset and the actions'
-    noise are seeded from (--seed, step): the estimate draws no training random number, and a resumed run (which
-    repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs. {} while Critic-I is T and
-    has not run yet; a stop signal ends it at the next episode's end (the evaluation is then discarded)."""
-    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
-        return {}
-    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
-    generator = torch.Generator(device).manual_seed(noise_seed)
-    set_mode(actor, "E")
-    all_obs, all_actions, all_g, n = [], [], [], 0
-    while n < SOFT_Q_BIAS_STATES:
-        obs, _ = env.reset(seed=env_seed if n == 0 else None)
-        rewards, log_pis, done = [], [], False
-        while not done:
-            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], generator)
-            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
-                all_obs.append(obs.ravel())
-                all_actions.append(action[0])
-            obs, reward, terminated, truncated, _ = env.step(action[0].cpu().numpy())
-            rewards.append(float(reward))
-            log_pis.append(log_pi)
-            done = terminated or truncated
-        bonuses = (-alpha * torch.cat(log_pis)).cpu().numpy()
-        all_g.append(soft_returns(rewards, bonuses, args.gamma, same_step=True)[:SOFT_Q_BIAS_CUTOFF])
-        n += len(all_g[-1])
-        if stop is not None and stop.received:
-            return {}
-    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
-    q = qf.critic_i_q(obs, torch.stack(all_actions), args.critic_modes[0]).mean(0)
-    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
-
-
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
-    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
-    options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
-    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
-
-
-def norm_config(args: Args, kind: NormKind) -> NormConfig:
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
-
-
-def package_versions() -> dict[str, str]:
-    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
-
-
-def main(args: Args) -> dict:
-    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    show_warnings_once()
-    args, ckpt = resume_args(args)
-    check_args(args)
-    if args.cudagraphs and not args.compile:
-        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
-    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
-        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
-        print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
-            file=sys.stderr,
-        )
-    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
-    run_name = os.path.basename(run_dir)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
-    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
-    if not ckpt:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
-
-    env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL's sac_continuous_action has no
-    # evaluation (nor a cleanrl_utils/evals entry). Kept: another seed would change every archived evaluation
-    eval_env = make_env(
-        args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
-    )
-
-    bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
-    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm), args.log_std_bounds, args.log_std_clip, args.log_prob)
-    actor = actor.to(device)
-    qf = TwinCritic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    qf_target = None if args.crossq_style else copy.deepcopy(qf).requires_grad_(False)
-    q_optimizer = make_optimizer(qf.parameters(), args, args.q_lr)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
-    target_entropy = -float(math.prod(env.action_space.shape))
-    # CleanRL's tuned temperature starts at log alpha = 0 (alpha = 1); --alpha is the fixed value without --autotune
-    log_alpha = torch.tensor(0.0 if args.autotune else math.log(args.alpha), device=device, requires_grad=True)
-    alpha = log_alpha.detach().exp()
-    capturable = args.cudagraphs and torch.cuda.is_available()
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr, capturable=capturable) if args.autotune else None
-    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
-
-    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
-    # --cudagraphs each whole step (optimizer included) recorded on its tenth call and replayed after that.
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, actor, qf, qf_target, alpha, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(
-            data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, args, actor_step_passes
-        )
-
-    if args.cudagraphs:
-        from tensordict.nn import CudaGraphModule
-
-        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
-        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
-        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
-        critic_step, actor_step = CudaGraphModule(critic_step, warmup=warmup), CudaGraphModule(actor_step, warmup=warmup)
-
-    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
-    metrics: dict[str, torch.Tensor] = {}
-    objects = {"actor": actor, "qf": qf, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
-    objects |= {"qf_target": qf_target} if qf_target is not None else {}
-    objects |= {"log_alpha": log_alpha, "alpha": alpha} | ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {})
-    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
-    start_step, eval_due = 0, False
-    if ckpt:
-        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
-        start_step, summary, metrics = ckpt["step"], loop["summary"], loop["metrics"]
-        start_time, update_start, eval_time = restore_clock(loop["clock"])
-        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
-        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
-    else:
-        obs, _ = env.reset(seed=args.seed)
-    progress = Progress(args.total_timesteps, start_step)
-    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
-    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
-
-    def checkpoint() -> str:
-        loop = {"summary": summary, "metrics": metrics, "clock": clock_state(start_time, update_start, eval_time), "eval_due": eval_due}
-        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
-
-    def evaluation() -> bool:
-        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
-        and the resumed run evaluates again)."""
-        nonlocal eval_time
-        t = time.time()
-        result = evaluate(actor, eval_env, args, device, stop)
-        if not stop.received:
-            result |= estimate_soft_q_bias(actor, qf, bias_env, alpha.item(), summary["steps"], args, device, stop)
-        eval_time += (time.time() - t) if update_start else 0.0
-        if stop.received:
-            return False
-        for k, v in result.items():
-            writer.add_scalar(k, v, summary["steps"] - 1)
-        ret = result["eval/episodic_return"]
-        summary["final_eval_return"] = ret
-        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
-        progress.write(
-            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
-        )
-        return True
-
-    stop = StopSignals()
-    try:
-        if eval_due:
-            eval_due = not evaluation()
-        for global_step in range(start_step, args.total_timesteps):
-            # ALGO LOGIC: put action logic here (acting never updates running statistics)
-            if global_step < args.learning_starts:
-                action = env.action_space.sample()
-            else:
-                set_mode(actor, "E")
-                with torch.no_grad():
-                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
-                action = action[0].cpu().numpy()
-
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            if "episode" in info:
-                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
-                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
-                progress.last_return = float(info["episode"]["r"])
-            # a truncated step stores its real next observation and bootstraps through it
-            rb.add(obs, action, reward, next_obs, terminated)
-            obs = env.reset()[0] if terminated or truncated else next_obs
-
-            # ALGO LOGIC: training (from step learning_starts on; CleanRL's `>` starts one step later)
-            if global_step >= args.learning_starts:
-                if update_start is None:
-                    update_start = time.time()
-                data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
-                if global_step % args.policy_frequency == 0:
-                    for _ in range(args.policy_frequency):
-                        mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                        metrics |= actor_step(data, mix)  # update_actor
-                if qf_target is not None and global_step % args.target_network_frequency == 0:
-                    update_target(qf, qf_target, args.tau, args.target_norm_stats)
-                summary["updates"] += 1
-
-                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
-                    values = {k: v.item() for k, v in metrics.items()} | {"losses/alpha": alpha.item()}
-                    for k, v in values.items():
-                        writer.add_scalar(k, v, global_step)
-                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
-                    if not all(math.isfinite(v) for v in values.values()):
-                        summary["steps"] = global_step + 1
-                        summary["status"] = "diverged"
-                        print(f"diverged at step {global_step + 1}: a loss or Q value is not finite", file=sys.stderr)
-                        break
-
-            summary["steps"] = global_step + 1
-            progress.step(summary["steps"])
-            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
-                eval_due = not evaluation()
-            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
-            stopping = stop.received  # read once: a signal arriving now is handled after the next step
-            if stopping or due:
-                path = checkpoint()
-            if stopping:
-                summary["status"] = "interrupted"
-                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
-                break
-        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
-            if args.checkpoint_freq or eval_due:
-                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
-            if summary["status"] == "running":
-                summary["status"] = "interrupted" if eval_due else "completed"
-    except KeyboardInterrupt:
-        summary["status"] = "interrupted"
-    finally:
-        stop.restore()
-        now = time.time()
-        summary["wall_time_s"] = now - start_time
-        update_time = now - update_start - eval_time if update_start else 0.0
-        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        if args.save_model:
-            torch.save(
-                {"actor": actor.state_dict(), "qf": qf.state_dict(), "log_alpha": log_alpha.detach()}
-                | ({"qf_target": qf_target.state_dict()} if qf_target is not None else {}),
-                os.path.join(run_dir, "model.pt"),
+    def __init__(self, args: Args):
+        """Take a resumed run's flags (--resume), check them, then make the run directory, config.json and the
+        TensorBoard writer and seed the RNGs: all before any environment or network exists."""
+        show_warnings_once()
+        self.args, self.ckpt = resume_args(args)
+        args, self.resumed = self.args, self.ckpt is not None
+        check_args(args)
+        name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        self.dir = checkpoint_run_dir(self.ckpt) if self.ckpt else os.path.join("runs", name)
+        if args.track:
+            try:
+                import wandb
+            except ImportError:
+                raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
+            name = os.path.basename(self.dir)
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=vars(args),
+                name=name,
+                save_code=True,
             )
-        env.close()
-        eval_env.close()
-        bias_env.close()
-        writer.close()
-    summary["run_dir"] = run_dir
-    return summary
+        os.makedirs(self.dir, exist_ok=True)
+        with open(os.path.join(self.dir, "config.json"), "w") as f:
+            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+        # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
+        self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
+        if not self.ckpt:
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+        self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
+        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+        self.metrics: dict = {}  # the latest value of each logged loss, which checkpoints save
+        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
+
+    def resume(self, saved: dict, generators: dict) -> None:
+        """Under --resume, load the checkpoint into `saved` (name -> network, optimizer, buffer or tensor) and
+        `generators` (numpy RNGs besides the global ones), and go on with its counters, clocks and last losses."""
+        if not self.ckpt:
+            return
+        loop = restore_checkpoint(self.ckpt, saved, generators)
+        self.summary, self.metrics = loop["summary"], loop["metrics"]
+        self.counters = {k: v for k, v in loop.items() if k not in ("summary", "metrics", "clock", "eval_due")}
+        self.start_time, self.update_start, self.eval_time = restore_clock(loop["clock"])
+        self.eval_pending = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
+
+    def start(self, saved: dict, generators: dict, unit: str = "step", every: int = 1) -> "Run":
+        """Start the clocks, the console and the stop signals; `saved` and `generators` are what each checkpoint saves
+        (the replay buffer, named "buffer", unless --no-checkpoint-buffer). A loop step is `every` steps of the run's
+        unit (DrQ-v2: a step of the agent is --action-repeat frames). Leaving the `with` block ends the run."""
+        self.saved, self.generators, self.unit, self.every = saved, generators, unit, every
+        if not self.resumed:
+            self.start_time = time.time()
+        self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
+        self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
+        begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
+        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}")
+        self.stop = StopSignals()
+        return self
+
+    def __enter__(self) -> "Run":
+        return self
+
+    def steps(self):
+        """The loop's steps, from the first one not done (0, or a resumed run's next) to the last of --total-timesteps.
+        Between two steps: progress on the console, a checkpoint every --checkpoint-freq, and the end of the loop on a
+        divergence or a stop signal (after a checkpoint). After the last: a final checkpoint, status completed.
+        During a step, summary["steps"] counts it as done (what its logs and evaluation are written at)."""
+        args, every, last = self.args, self.every, self.args.total_timesteps // self.every
+        if self.summary["status"] != "running":  # the repeated evaluation of a resumed run diverged
+            return
+        for step in range(self.summary["steps"] // every, last):
+            if self.update_start is None and step * every >= args.learning_starts:
+                self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
+                self.progress.restart(step * every)
+                self.progress.warmup_until = None
+                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+            self.summary["steps"], self.in_step = (step + 1) * every, True
+            yield step
+            self.in_step = False
+            if self.summary["status"] != "running":  # diverged
+                return
+            steps = self.summary["steps"]
+            self.progress.step(steps)
+            stopping = self.stop.received  # read once: a signal arriving now is handled after the next step
+            if stopping or (args.checkpoint_freq and steps % args.checkpoint_freq < every and step < last - 1):
+                path = self.checkpoint()
+            if stopping:
+                self.summary["status"] = "interrupted"
+                print(f"{stopping}: wrote {path}; continue with --resume {self.dir}", file=sys.stderr, flush=True)
+                return
+        if args.checkpoint_freq or self.eval_pending:
+            self.checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
+        if self.summary["status"] == "running":
+            self.summary["status"] = "interrupted" if self.eval_pending else "completed"
+
+    def log_episode(self, step: int, episodic_return: float, length: int) -> None:
+        self.writer.add_scalar("charts/episodic_return", episodic_return, step)
+        self.writer.add_scalar("charts/episodic_length", length, step)
+        self.progress.last_return = float(episodic_return)
+
+    def log_metrics(self, step: int, metrics: dict) -> None:
+        """Write the losses and diagnostics (device tensors: this is the loop's only host sync) and charts/SPS at
+        `step`. A value that is not finite ends the run as diverged after this step."""
+        values = {k: float(v) for k, v in metrics.items()}
+        for k, v in values.items():
+            self.writer.add_scalar(k, v, step)
+        self.writer.add_scalar("charts/SPS", int(self.summary["steps"] / (time.time() - self.start_time)), step)
+        if not all(math.isfinite(v) for v in values.values()):
+            self.diverged(self.summary["steps"], "a loss or Q value")
+
+    def evaluation_due(self) -> bool:
+        """In the loop: whether this step ends an --eval-freq interval or the run. Before it: whether a resumed run
+        repeats an evaluation that a stop signal cut short. When it is due, the evaluation's clock starts."""
+        steps, last = self.summary["steps"], self.args.total_timesteps // self.every * self.every
+        if self.in_step:
+            due = steps % self.args.eval_freq < self.every or steps == last
+        else:
+            due = self.eval_pending
+        due = due and self.summary["status"] == "running"
+        if due:
+            self.eval_start = time.time()
+        return due
+
+    def log_evaluation(self, result: dict[str, float]) -> None:
+        """Log an evaluation at the step just done, unless a stop signal cut it short: then nothing is logged and a
+        resumed run repeats it. A return that is not finite ends the run as diverged."""
+        self.eval_time += (time.time() - self.eval_start) if self.update_start else 0.0
+        self.eval_pending = bool(self.stop.received)
+        if self.eval_pending:
+            return
+        steps = self.summary["steps"]
+        for k, v in result.items():
+            self.writer.add_scalar(k, v, steps - self.every)
+        ret = result["eval/episodic_return"]
+        if not math.isfinite(ret):
+            self.diverged(steps, "the evaluation return")
+            return
+        self.summary["final_eval_return"] = ret
+        self.summary["best_eval_return"] = max(ret, self.summary["best_eval_return"] or -math.inf)
+        sps = int(steps / (time.time() - self.start_time))
+        self.progress.write(f"{self.unit} {steps}/{self.args.total_timesteps}  eval return {ret:.1f}  SPS {sps}")
+
+    def diverged(self, steps: int, what: str) -> None:
+        self.summary["steps"], self.summary["status"] = steps, "diverged"
+        print(f"diverged at step {steps}: {what} is not finite", file=sys.stderr)
+
+    def checkpoint(self) -> str:
+        saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
+        clock = clock_state(self.start_time, self.update_start, self.eval_time)
+        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
+
+    def __exit__(self, kind, error, traceback) -> bool:
+        """Write summary.json and close TensorBoard however the loop ended. A second Ctrl-C (KeyboardInterrupt) ends
+        the run here, as interrupted."""
+        self.stop.restore()
+        if kind is KeyboardInterrupt:
+            self.summary["status"] = "interrupted"
+            self.summary["steps"] -= self.every if self.in_step else 0  # the step under way is not done
+        now = time.time()
+        self.summary["wall_time_s"] = now - self.start_time
+        update_time = now - self.update_start - self.eval_time if self.update_start else 0.0
+        self.summary["update_sps"] = self.summary["updates"] / update_time if update_time > 0 else None
+        with open(os.path.join(self.dir, "summary.json"), "w") as f:
+            json.dump(self.summary, f, indent=2)
+        self.writer.close()
+        self.summary["run_dir"] = self.dir
+        return kind is KeyboardInterrupt
+
+
+# ---- end of pasted block: run ----
 
 
 if __name__ == "__main__":
