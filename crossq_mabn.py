@@ -157,6 +157,573 @@ class Args:
     shapes the run (env, sizes, norms, modes, ...) is refused"""
 
 
+def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
+    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
+    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+
+
+def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
+    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
+    if video_dir:
+        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
+    env = gym.wrappers.RecordEpisodeStatistics(env)
+    env.action_space.seed(seed)
+    return env
+
+
+# CrossQ clips the log std to [-20, 2] (a hard clip, as SAC's original code; not CleanRL's tanh rescaling)
+LOG_STD_MAX, LOG_STD_MIN = 2.0, -20.0
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy in [-1, 1] (CrossQ's; unscale_action maps it to the env's bounds)."""
+
+    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
+        self.net = MLP(obs_dim, hidden, 2 * act_dim, norm)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterized action in [-1, 1] and its log-probability. As in CrossQ (SB3/SBX), the density is the
+        tanh-squashed Gaussian's in the [-1, 1] box, with the exact log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)).
+        The noise comes from `generator` when given (the Q-bias estimate's own), else from torch's global RNG."""
+        mean, log_std = self(obs)
+        if generator is None:
+            noise = torch.randn_like(mean)
+        else:
+            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        u = mean + log_std.exp() * noise
+        log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi) - 2 * (math.log(2) - u - F.softplus(-2 * u))
+        return torch.tanh(u), log_prob.sum(-1)
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+def scale_action(space: gym.spaces.Box, action: np.ndarray) -> np.ndarray:
+    """An environment action in [low, high] -> [-1, 1] (SB3's policy.scale_action), for random warm-up actions."""
+    return 2.0 * (action - space.low) / (space.high - space.low) - 1.0
+
+
+def unscale_action(space: gym.spaces.Box, action: np.ndarray) -> np.ndarray:
+    """A policy action in [-1, 1] -> [low, high] (SB3's policy.unscale_action): only env.step sees env units."""
+    return space.low + 0.5 * (action + 1.0) * (space.high - space.low)
+
+
+class TwinCritic(nn.Module):
+    """Q1 and Q2 as one ensemble of two MLPs with hidden widths [width, width]: (s, a) -> [2, B], a in [-1, 1]."""
+
+    def __init__(self, env: gym.Env, width: int, norm: "NormConfig"):
+        super().__init__()
+        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
+        self.net = MLP(in_dim, (width, width), 1, norm, members=2)
+        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, actions], dim=1))[..., 0]
+
+    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
+        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
+        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        x = torch.cat([obs, actions], dim=1)
+        if letter == "T":
+            return self.net.with_batch_stats(x, self.critic_i_batch)[..., 0]
+        set_mode(self, "E")
+        return self.net(x)[..., 0]
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    terminations: torch.Tensor
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions on the training device; sampling never leaves the device."""
+
+    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.size, self.pos, self.full, self.device = size, 0, False, device
+        self.obs = torch.empty(size, obs_dim, device=device)
+        self.next_obs = torch.empty(size, obs_dim, device=device)
+        self.actions = torch.empty(size, act_dim, device=device)
+        self.rewards = torch.empty(size, device=device)
+        self.terminations = torch.empty(size, device=device)
+
+    def __len__(self) -> int:
+        return self.size if self.full else self.pos
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
+        i = self.pos
+        self.obs[i] = torch.as_tensor(obs.ravel())
+        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
+        self.actions[i] = torch.as_tensor(action.ravel())
+        self.rewards[i] = float(reward)
+        self.terminations[i] = float(terminated)
+        self.pos = (i + 1) % self.size
+        self.full = self.full or self.pos == 0
+
+    def state_dict(self) -> dict:
+        """The filled part only."""
+        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
+        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pos, self.full = state["pos"], state["full"]
+        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
+            getattr(self, k)[: len(state[k])] = state[k]
+
+    def sample(self, n: int) -> Batch:
+        idx = torch.randint(len(self), (n,), device=self.device)
+        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
+
+
+def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr, foreach=True)
+    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
+    capturable = args.cudagraphs and torch.cuda.is_available()
+    return torch.optim.Adam(params, lr=lr, betas=(args.adam_beta1, 0.999), fused=True, capturable=capturable)
+
+
+def norm_config(args: Args, kind: NormKind) -> "NormConfig":
+    # BatchRenorm's warm-up counts updates, which update_critic and update_actor count (count_warmup)
+    return NormConfig(
+        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax, "updates"
+    )
+
+
+def critic_passes(data: Batch, actor: Actor, qf: TwinCritic, alpha: torch.Tensor, args: Args) -> dict[str, torch.Tensor]:
+    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+    with torch.no_grad():
+        # Actor-II: the current policy's next action. (The authors' mode-study code keeps a T-mode Actor-II's
+        # running-statistics update only when Actor-I is E; here every T pass moves them, as DESIGN.md says.)
+        set_mode(actor, args.actor_modes[1])
+        next_actions, next_log_pi = actor.sample(data.next_obs)
+    if args.critic_modes[1:] == "TT":
+        # Critic-II + Critic-III: CrossQ's joint pass. One forward on [(s_t, a_t); (s_{t+1}, a_{t+1})], so the
+        # batch statistics span both halves; split afterwards, the target half detached (no target network).
+        set_mode(qf, "T")
+        q, next_q = qf(torch.cat([data.obs, data.next_obs]), torch.cat([data.actions, next_actions])).chunk(2, dim=1)
+        next_q = next_q.detach()
+    else:
+        with torch.no_grad():
+            # Critic-III: the same critics on (s_{t+1}, a_{t+1}), a pass of their own
+            set_mode(qf, args.critic_modes[2])
+            next_q = qf(data.next_obs, next_actions)
+        # Critic-II: both critics on the buffer's (s_t, a_t)
+        set_mode(qf, args.critic_modes[1])
+        q = qf(data.obs, data.actions)
+    # soft target y = r + gamma * (1 - done) * (min_k Q_k(s', a') - alpha log pi(a'|s')); CrossQ's loss is
+    # 0.5 * the squared error, averaged over the batch and summed over the two critics
+    target = data.rewards + args.gamma * (1 - data.terminations) * (next_q.min(0).values - alpha * next_log_pi)
+    qf_loss = 0.5 * (q - target).square().mean(1).sum()
+    qf_loss.backward(inputs=list(qf.parameters()))
+    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
+
+
+def update_critic(
+    data: Batch, actor: Actor, qf: TwinCritic, alpha: torch.Tensor, q_optimizer: torch.optim.Optimizer, args: Args, passes=critic_passes
+) -> dict[str, torch.Tensor]:
+    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
+    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
+    q_optimizer.zero_grad(set_to_none=True)
+    metrics = passes(data, actor, qf, alpha, args)
+    q_optimizer.step()
+    # BatchRenorm's warm-up counts the T passes whose running statistics CrossQ's code keeps (see the docstring at the
+    # top): the critic's Critic-II/III here, and Actor-II for an actor whose Actor-I runs in E (the authors' _train
+    # keeps a T Actor-II's update only then)
+    if "T" in args.critic_modes[1:]:
+        count_warmup(qf)
+    if args.actor_modes == "ET":
+        count_warmup(actor)
+    return metrics
+
+
+def actor_passes(
+    data: Batch,
+    mix: Batch | None,
+    actor: Actor,
+    qf: TwinCritic,
+    log_alpha: torch.Tensor,
+    alpha: torch.Tensor,
+    target_entropy: float,
+    tune_alpha: bool,
+    args: Args,
+) -> dict[str, torch.Tensor]:
+    """The actor update's passes, its losses and their gradients: under --compile, one graph (see update_critic)."""
+    # Actor-I: a'_t ~ pi(s_t), reparameterized
+    set_mode(actor, args.actor_modes[0])
+    pi, log_pi = actor.sample(data.obs)
+    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only
+    # shape the batch statistics. Only the actor's parameters get gradients (backward(inputs=...)),
+    # so autograd skips the critic's weight gradients. (The authors' code drops the running-statistics
+    # update of a T-mode Critic-I pass; here a T pass always moves them, as in every script.)
+    set_mode(qf, args.critic_modes[0])
+    obs, actions = data.obs, pi
+    if mix is not None:
+        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
+    q_pi = qf(obs, actions)[:, : len(pi)].min(0).values
+    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
+    actor_loss = (alpha * log_pi - q_pi).mean()
+    metrics = {
+        "losses/actor_loss": actor_loss.detach(),
+        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
+        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
+        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
+    }
+    if not tune_alpha:
+        actor_loss.backward(inputs=list(actor.parameters()))
+        return metrics
+    # the temperature loss reuses Actor-I's log-probabilities: no second actor pass. alpha * (H - H_target), as the
+    # CrossQ authors' code (and CleanRL); SBX's CrossQ differentiates log(alpha) * (H - H_target) instead, which
+    # has the same sign and, under Adam, nearly the same steps. The two losses share no parameter, so one backward
+    # of their sum gives each its own gradients.
+    alpha_loss = -(log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
+    (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
+    return metrics | {"losses/alpha_loss": alpha_loss.detach()}
+
+
+def update_actor(
+    data: Batch,
+    mix: Batch | None,
+    actor: Actor,
+    qf: TwinCritic,
+    log_alpha: torch.Tensor,
+    alpha: torch.Tensor,
+    actor_optimizer: torch.optim.Optimizer,
+    alpha_optimizer: torch.optim.Optimizer | None,
+    target_entropy: float,
+    args: Args,
+    passes=actor_passes,
+) -> dict[str, torch.Tensor]:
+    """One actor step (and temperature step), the optimizers eager around `passes` as in update_critic."""
+    actor_optimizer.zero_grad(set_to_none=True)
+    if alpha_optimizer is not None:
+        alpha_optimizer.zero_grad(set_to_none=True)
+    metrics = passes(data, mix, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
+    actor_optimizer.step()
+    if args.actor_modes[0] == "T":  # the actor's warm-up counts its own updates (see update_critic)
+        count_warmup(actor)
+    if alpha_optimizer is not None:
+        alpha_optimizer.step()
+        alpha.copy_(log_alpha.detach().exp())
+    return metrics
+
+
+def compile_passes(passes, backend: str = "inductor"):
+    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
+    into it (trace_autograd_ops) and BatchRenorm's host-side warm-up count (of updates, here) read as an integer input
+    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
+    breaks do not depend on the backend.)"""
+    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
+    options = {"fallback_random": True} if backend == "inductor" else None
+    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
+
+
+def cudagraph_warmups(args: Args) -> tuple[int, int]:
+    """CudaGraphModule's `warmup` for the critic step and the actor step under --cudagraphs: the call that records
+    each, once every graph its calls need is compiled (the first calls may compile up to three per step) and past
+    BatchRenorm's warm-up switch, whose recorded branch every replay repeats. The critic's count, and that of an actor
+    whose Actor-I runs in E, reach --brn-warmup-steps within as many critic steps; an actor whose Actor-I runs in T
+    counts actor steps, so a critic step whose Actor-II runs that actor in T waits policy_delay times as long."""
+    brn = args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0
+    return 10 + brn * (args.policy_delay if args.actor_modes == "TT" else 1), 10 + brn
+
+
+@torch.no_grad()
+def evaluate(actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: "StopSignals | None" = None) -> dict[str, float]:
+    """Deterministic episodes, every network in E mode: their mean return. A stop signal ends the evaluation at the
+    next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
+    set_mode(actor, "E")
+    episode_returns = []
+    for _ in range(args.eval_episodes):
+        obs, _ = env.reset()
+        ret, done = 0.0, False
+        while not done:
+            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action))
+            ret += float(reward)
+            done = terminated or truncated
+        episode_returns.append(ret)
+        if stop is not None and stop.received:
+            break
+    return {"eval/episodic_return": float(np.mean(episode_returns))}
+
+
+@torch.no_grad()
+def estimate_soft_q_bias(
+    actor: Actor, qf: TwinCritic, env: gym.Env, alpha: float, step: int, args: Args, device: torch.device, stop: "StopSignals | None" = None
+) -> dict[str, float]:
+    """REDQ's Q bias of the soft critic at an evaluation, with the authors' returns (soft_returns' same_step: r_t paired
+    with a_t's own bonus, as their port; REDQ's G_t holds a_{t+1}'s on): stochastic episodes on an env
+    of its own, the actor in E as in acting, until SOFT_Q_BIAS_STATES states; the bonus -alpha log pi with the current
+    alpha (as theirs); Q the mean over both critics (REDQ's) as Critic-I computes it (E: running statistics; T: the last
+    Critic-I batch's; the authors' callback always runs the critic in eval mode). The env's reset and the actions'
+    noise are seeded from (--seed, step): the estimate draws no training random number, and a resumed run (which
+    repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs. {} while Critic-I is T and
+    has not run yet; a stop signal ends it at the next episode's end (the evaluation is then discarded)."""
+    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
+        return {}
+    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
+    generator = torch.Generator(device).manual_seed(noise_seed)
+    set_mode(actor, "E")
+    all_obs, all_actions, all_g, n = [], [], [], 0
+    while n < SOFT_Q_BIAS_STATES:
+        obs, _ = env.reset(seed=env_seed if n == 0 else None)
+        rewards, log_pis, done = [], [], False
+        while not done:
+            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], generator)
+            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
+                all_obs.append(obs.ravel())
+                all_actions.append(action[0])  # in [-1, 1], as the critic sees actions
+            obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action[0].cpu().numpy()))
+            rewards.append(float(reward))
+            log_pis.append(log_pi)
+            done = terminated or truncated
+        bonuses = (-alpha * torch.cat(log_pis)).cpu().numpy()
+        all_g.append(soft_returns(rewards, bonuses, args.gamma, same_step=True)[:SOFT_Q_BIAS_CUTOFF])
+        n += len(all_g[-1])
+        if stop is not None and stop.received:
+            return {}
+    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
+    q = qf.critic_i_q(obs, torch.stack(all_actions), args.critic_modes[0]).mean(0)
+    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
+
+
+def main(args: Args) -> dict:
+    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
+    show_warnings_once()
+    args, ckpt = resume_args(args)
+    check_args(args)
+    if args.cudagraphs and not args.compile:
+        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        print(
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            file=sys.stderr,
+        )
+    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
+    run_name = os.path.basename(run_dir)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
+    if not ckpt:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+
+    env = make_env(args.env_id, args.seed)
+    # the evaluation env is seeded seed + 10_000, apart from training's, where the authors' CrossQ/train.py seeds it with
+    # the run's seed (make_vec_env(..., seed=seed)). Kept: another seed would change every archived evaluation
+    eval_env = make_env(
+        args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
+    )
+
+    bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
+    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
+    qf = TwinCritic(env, args.critic_width, norm_config(args, args.critic_norm)).to(device)
+    q_optimizer = make_optimizer(qf.parameters(), args, args.q_lr)
+    actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
+    target_entropy = -float(math.prod(env.action_space.shape))
+    log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
+    alpha = log_alpha.detach().exp()
+    capturable = args.cudagraphs and torch.cuda.is_available()
+    # CrossQ: the temperature learns at the actor's rate
+    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.policy_lr, capturable=capturable) if args.autotune else None
+    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+
+    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
+    # --cudagraphs each whole step (optimizer included) recorded on its tenth call (under brn after BatchRenorm's
+    # warm-up, cudagraph_warmups) and replayed after that.
+    critic_step_passes, actor_step_passes = critic_passes, actor_passes
+    if args.compile:
+        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
+
+    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
+        return update_critic(data, actor, qf, alpha, q_optimizer, args, critic_step_passes)
+
+    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
+        return update_actor(
+            data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, args, actor_step_passes
+        )
+
+    if args.cudagraphs:
+        from tensordict.nn import CudaGraphModule
+
+        critic_warmup, actor_warmup = cudagraph_warmups(args)
+        critic_step, actor_step = CudaGraphModule(critic_step, warmup=critic_warmup), CudaGraphModule(actor_step, warmup=actor_warmup)
+
+    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
+    metrics: dict[str, torch.Tensor] = {}
+    objects = {"actor": actor, "qf": qf, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
+    objects |= {"log_alpha": log_alpha, "alpha": alpha} | ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {})
+    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
+
+    def diverged(step: int, what: str) -> None:
+        summary["steps"], summary["status"] = step, "diverged"
+        print(f"diverged at step {step}: {what} is not finite", file=sys.stderr)
+
+    start_step, eval_due = 0, False
+    if ckpt:
+        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
+        start_step, summary, metrics = ckpt["step"], loop["summary"], loop["metrics"]
+        start_time, update_start, eval_time = restore_clock(loop["clock"])
+        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
+        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
+    else:
+        obs, _ = env.reset(seed=args.seed)
+    progress = Progress(args.total_timesteps, start_step)
+    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
+    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
+
+    def checkpoint() -> str:
+        loop = {"summary": summary, "metrics": metrics, "clock": clock_state(start_time, update_start, eval_time), "eval_due": eval_due}
+        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
+
+    def evaluation() -> bool:
+        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
+        and the resumed run evaluates again). A non-finite return marks the run diverged."""
+        nonlocal eval_time
+        t = time.time()
+        result = evaluate(actor, eval_env, args, device, stop)
+        if not stop.received:
+            result |= estimate_soft_q_bias(actor, qf, bias_env, alpha.item(), summary["steps"], args, device, stop)
+        eval_time += (time.time() - t) if update_start else 0.0
+        if stop.received:
+            return False
+        for k, v in result.items():
+            writer.add_scalar(k, v, summary["steps"] - 1)
+        ret = result["eval/episodic_return"]
+        if not math.isfinite(ret):
+            diverged(summary["steps"], "the evaluation return")
+            return True
+        summary["final_eval_return"] = ret
+        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
+        progress.write(
+            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
+        )
+        return True
+
+    stop = StopSignals()
+    try:
+        if eval_due:
+            eval_due = not evaluation()
+        steps = range(start_step, args.total_timesteps) if summary["status"] == "running" else range(0)  # not after a diverged one
+        for global_step in steps:
+            # ALGO LOGIC: put action logic here (acting never updates running statistics). The buffer and the
+            # critic get actions in [-1, 1], the environment in its own units (SB3's scale/unscale_action).
+            if global_step < args.learning_starts:
+                env_action = env.action_space.sample()
+                action = scale_action(env.action_space, env_action)
+            else:
+                set_mode(actor, "E")
+                with torch.no_grad():
+                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+                action = action[0].cpu().numpy()
+                # the action is on the host anyway: a NaN policy stops here instead of reaching the simulator
+                if not np.isfinite(action).all():
+                    diverged(global_step, "the policy's action")
+                    break
+                env_action = unscale_action(env.action_space, action)
+
+            next_obs, reward, terminated, truncated, info = env.step(env_action)
+            if "episode" in info:
+                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
+                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
+                progress.last_return = float(info["episode"]["r"])
+            # a truncated step stores its real next observation and bootstraps through it
+            rb.add(obs, action, reward, next_obs, terminated)
+            obs = env.reset()[0] if terminated or truncated else next_obs
+
+            # ALGO LOGIC: training
+            if global_step >= args.learning_starts:
+                if update_start is None:
+                    update_start = time.time()
+                data = rb.sample(args.batch_size)
+                metrics |= critic_step(data)  # update_critic
+                summary["updates"] += 1
+                if summary["updates"] % args.policy_delay == 0:
+                    mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    metrics |= actor_step(data, mix)  # update_actor
+
+                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
+                    values = {k: v.item() for k, v in metrics.items()} | {"losses/alpha": alpha.item()}
+                    for k, v in values.items():
+                        writer.add_scalar(k, v, global_step)
+                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
+                    if not all(math.isfinite(v) for v in values.values()):
+                        diverged(global_step + 1, "a loss or Q value")
+                        break
+
+            summary["steps"] = global_step + 1
+            progress.step(summary["steps"])
+            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
+                eval_due = not evaluation()
+                if summary["status"] == "diverged":
+                    break
+            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
+            stopping = stop.received  # read once: a signal arriving now is handled after the next step
+            if stopping or due:
+                path = checkpoint()
+            if stopping:
+                summary["status"] = "interrupted"
+                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
+                break
+        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
+            if args.checkpoint_freq or eval_due:
+                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
+            if summary["status"] == "running":
+                summary["status"] = "interrupted" if eval_due else "completed"
+    except KeyboardInterrupt:
+        summary["status"] = "interrupted"
+    finally:
+        stop.restore()
+        now = time.time()
+        summary["wall_time_s"] = now - start_time
+        update_time = now - update_start - eval_time if update_start else 0.0
+        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=2)
+        if args.save_model:
+            torch.save(
+                {"actor": actor.state_dict(), "qf": qf.state_dict(), "log_alpha": log_alpha.detach()},
+                os.path.join(run_dir, "model.pt"),
+            )
+        env.close()
+        eval_env.close()
+        bias_env.close()
+        writer.close()
+    summary["run_dir"] = run_dir
+    return summary
+
+
 class ConfigError(ValueError):
     """A bad command-line value; its message is one sentence for the user."""
 
@@ -239,19 +806,11 @@ def check_args(args: Args) -> None:
         )
 
 
-def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
-    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+def package_versions() -> dict[str, str]:
+    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
 
 
-def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
-    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
-    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
-    if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
-    env = gym.wrappers.RecordEpisodeStatistics(env)
-    env.action_space.seed(seed)
-    return env
+# ---- everything below is pasted verbatim in every script ----
 
 
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
@@ -856,562 +1415,6 @@ class Progress:
 
 
 # ---- end of pasted block: run setup and console ----
-
-
-# CrossQ clips the log std to [-20, 2] (a hard clip, as SAC's original code; not CleanRL's tanh rescaling)
-LOG_STD_MAX, LOG_STD_MIN = 2.0, -20.0
-
-
-class Actor(nn.Module):
-    """Tanh-squashed Gaussian policy in [-1, 1] (CrossQ's; unscale_action maps it to the env's bounds)."""
-
-    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
-        self.net = MLP(obs_dim, hidden, 2 * act_dim, norm)
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mean, log_std = self.net(obs)[0].chunk(2, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-
-    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterized action in [-1, 1] and its log-probability. As in CrossQ (SB3/SBX), the density is the
-        tanh-squashed Gaussian's in the [-1, 1] box, with the exact log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)).
-        The noise comes from `generator` when given (the Q-bias estimate's own), else from torch's global RNG."""
-        mean, log_std = self(obs)
-        if generator is None:
-            noise = torch.randn_like(mean)
-        else:
-            noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-        u = mean + log_std.exp() * noise
-        log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi) - 2 * (math.log(2) - u - F.softplus(-2 * u))
-        return torch.tanh(u), log_prob.sum(-1)
-
-    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self(obs)[0])
-
-
-def scale_action(space: gym.spaces.Box, action: np.ndarray) -> np.ndarray:
-    """An environment action in [low, high] -> [-1, 1] (SB3's policy.scale_action), for random warm-up actions."""
-    return 2.0 * (action - space.low) / (space.high - space.low) - 1.0
-
-
-def unscale_action(space: gym.spaces.Box, action: np.ndarray) -> np.ndarray:
-    """A policy action in [-1, 1] -> [low, high] (SB3's policy.unscale_action): only env.step sees env units."""
-    return space.low + 0.5 * (action + 1.0) * (space.high - space.low)
-
-
-class TwinCritic(nn.Module):
-    """Q1 and Q2 as one ensemble of two MLPs with hidden widths [width, width]: (s, a) -> [2, B], a in [-1, 1]."""
-
-    def __init__(self, env: gym.Env, width: int, norm: NormConfig):
-        super().__init__()
-        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
-        self.net = MLP(in_dim, (width, width), 1, norm, members=2)
-        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
-
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, actions], dim=1))[..., 0]
-
-    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
-        x = torch.cat([obs, actions], dim=1)
-        if letter == "T":
-            return self.net.with_batch_stats(x, self.critic_i_batch)[..., 0]
-        set_mode(self, "E")
-        return self.net(x)[..., 0]
-
-
-class Batch(NamedTuple):
-    obs: torch.Tensor
-    actions: torch.Tensor
-    rewards: torch.Tensor
-    next_obs: torch.Tensor
-    terminations: torch.Tensor
-
-
-class ReplayBuffer:
-    """A ring buffer of transitions on the training device; sampling never leaves the device."""
-
-    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.size, self.pos, self.full, self.device = size, 0, False, device
-        self.obs = torch.empty(size, obs_dim, device=device)
-        self.next_obs = torch.empty(size, obs_dim, device=device)
-        self.actions = torch.empty(size, act_dim, device=device)
-        self.rewards = torch.empty(size, device=device)
-        self.terminations = torch.empty(size, device=device)
-
-    def __len__(self) -> int:
-        return self.size if self.full else self.pos
-
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
-        i = self.pos
-        self.obs[i] = torch.as_tensor(obs.ravel())
-        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
-        self.actions[i] = torch.as_tensor(action.ravel())
-        self.rewards[i] = float(reward)
-        self.terminations[i] = float(terminated)
-        self.pos = (i + 1) % self.size
-        self.full = self.full or self.pos == 0
-
-    def state_dict(self) -> dict:
-        """The filled part only."""
-        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
-        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.pos, self.full = state["pos"], state["full"]
-        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
-            getattr(self, k)[: len(state[k])] = state[k]
-
-    def sample(self, n: int) -> Batch:
-        idx = torch.randint(len(self), (n,), device=self.device)
-        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
-
-
-def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
-    if args.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=lr, foreach=True)
-    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
-    capturable = args.cudagraphs and torch.cuda.is_available()
-    return torch.optim.Adam(params, lr=lr, betas=(args.adam_beta1, 0.999), fused=True, capturable=capturable)
-
-
-def critic_passes(data: Batch, actor: Actor, qf: TwinCritic, alpha: torch.Tensor, args: Args) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
-    with torch.no_grad():
-        # Actor-II: the current policy's next action. (The authors' mode-study code keeps a T-mode Actor-II's
-        # running-statistics update only when Actor-I is E; here every T pass moves them, as DESIGN.md says.)
-        set_mode(actor, args.actor_modes[1])
-        next_actions, next_log_pi = actor.sample(data.next_obs)
-    if args.critic_modes[1:] == "TT":
-        # Critic-II + Critic-III: CrossQ's joint pass. One forward on [(s_t, a_t); (s_{t+1}, a_{t+1})], so the
-        # batch statistics span both halves; split afterwards, the target half detached (no target network).
-        set_mode(qf, "T")
-        q, next_q = qf(torch.cat([data.obs, data.next_obs]), torch.cat([data.actions, next_actions])).chunk(2, dim=1)
-        next_q = next_q.detach()
-    else:
-        with torch.no_grad():
-            # Critic-III: the same critics on (s_{t+1}, a_{t+1}), a pass of their own
-            set_mode(qf, args.critic_modes[2])
-            next_q = qf(data.next_obs, next_actions)
-        # Critic-II: both critics on the buffer's (s_t, a_t)
-        set_mode(qf, args.critic_modes[1])
-        q = qf(data.obs, data.actions)
-    # soft target y = r + gamma * (1 - done) * (min_k Q_k(s', a') - alpha log pi(a'|s')); CrossQ's loss is
-    # 0.5 * the squared error, averaged over the batch and summed over the two critics
-    target = data.rewards + args.gamma * (1 - data.terminations) * (next_q.min(0).values - alpha * next_log_pi)
-    qf_loss = 0.5 * (q - target).square().mean(1).sum()
-    qf_loss.backward(inputs=list(qf.parameters()))
-    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
-
-
-def update_critic(
-    data: Batch, actor: Actor, qf: TwinCritic, alpha: torch.Tensor, q_optimizer: torch.optim.Optimizer, args: Args, passes=critic_passes
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, actor, qf, alpha, args)
-    q_optimizer.step()
-    # BatchRenorm's warm-up counts the T passes whose running statistics CrossQ's code keeps (see the docstring at the
-    # top): the critic's Critic-II/III here, and Actor-II for an actor whose Actor-I runs in E (the authors' _train
-    # keeps a T Actor-II's update only then)
-    if "T" in args.critic_modes[1:]:
-        count_warmup(qf)
-    if args.actor_modes == "ET":
-        count_warmup(actor)
-    return metrics
-
-
-def actor_passes(
-    data: Batch,
-    mix: Batch | None,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    target_entropy: float,
-    tune_alpha: bool,
-    args: Args,
-) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its losses and their gradients: under --compile, one graph (see update_critic)."""
-    # Actor-I: a'_t ~ pi(s_t), reparameterized
-    set_mode(actor, args.actor_modes[0])
-    pi, log_pi = actor.sample(data.obs)
-    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only
-    # shape the batch statistics. Only the actor's parameters get gradients (backward(inputs=...)),
-    # so autograd skips the critic's weight gradients. (The authors' code drops the running-statistics
-    # update of a T-mode Critic-I pass; here a T pass always moves them, as in every script.)
-    set_mode(qf, args.critic_modes[0])
-    obs, actions = data.obs, pi
-    if mix is not None:
-        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
-    q_pi = qf(obs, actions)[:, : len(pi)].min(0).values
-    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
-    actor_loss = (alpha * log_pi - q_pi).mean()
-    metrics = {
-        "losses/actor_loss": actor_loss.detach(),
-        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
-        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
-        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
-    }
-    if not tune_alpha:
-        actor_loss.backward(inputs=list(actor.parameters()))
-        return metrics
-    # the temperature loss reuses Actor-I's log-probabilities: no second actor pass. alpha * (H - H_target), as the
-    # CrossQ authors' code (and CleanRL); SBX's CrossQ differentiates log(alpha) * (H - H_target) instead, which
-    # has the same sign and, under Adam, nearly the same steps. The two losses share no parameter, so one backward
-    # of their sum gives each its own gradients.
-    alpha_loss = -(log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
-    (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
-    return metrics | {"losses/alpha_loss": alpha_loss.detach()}
-
-
-def update_actor(
-    data: Batch,
-    mix: Batch | None,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    actor_optimizer: torch.optim.Optimizer,
-    alpha_optimizer: torch.optim.Optimizer | None,
-    target_entropy: float,
-    args: Args,
-    passes=actor_passes,
-) -> dict[str, torch.Tensor]:
-    """One actor step (and temperature step), the optimizers eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    if alpha_optimizer is not None:
-        alpha_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
-    actor_optimizer.step()
-    if args.actor_modes[0] == "T":  # the actor's warm-up counts its own updates (see update_critic)
-        count_warmup(actor)
-    if alpha_optimizer is not None:
-        alpha_optimizer.step()
-        alpha.copy_(log_alpha.detach().exp())
-    return metrics
-
-
-@torch.no_grad()
-def evaluate(actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None) -> dict[str, float]:
-    """Deterministic episodes, every network in E mode: their mean return. A stop signal ends the evaluation at the
-    next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
-    set_mode(actor, "E")
-    episode_returns = []
-    for _ in range(args.eval_episodes):
-        obs, _ = env.reset()
-        ret, done = 0.0, False
-        while not done:
-            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
-            obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action))
-            ret += float(reward)
-            done = terminated or truncated
-        episode_returns.append(ret)
-        if stop is not None and stop.received:
-            break
-    return {"eval/episodic_return": float(np.mean(episode_returns))}
-
-
-@torch.no_grad()
-def estimate_soft_q_bias(
-    actor: Actor, qf: TwinCritic, env: gym.Env, alpha: float, step: int, args: Args, device: torch.device, stop: StopSignals | None = None
-) -> dict[str, float]:
-    """REDQ's Q bias of the soft critic at an evaluation, with the authors' returns (soft_returns' same_step: r_t paired
-    with a_t's own bonus, as their port; REDQ's G_t holds a_{t+1}'s on): stochastic episodes on an env
-    of its own, the actor in E as in acting, until SOFT_Q_BIAS_STATES states; the bonus -alpha log pi with the current
-    alpha (as theirs); Q the mean over both critics (REDQ's) as Critic-I computes it (E: running statistics; T: the last
-    Critic-I batch's; the authors' callback always runs the critic in eval mode). The env's reset and the actions'
-    noise are seeded from (--seed, step): the estimate draws no training random number, and a resumed run (which
-    repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs. {} while Critic-I is T and
-    has not run yet; a stop signal ends it at the next episode's end (the evaluation is then discarded)."""
-    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
-        return {}
-    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
-    generator = torch.Generator(device).manual_seed(noise_seed)
-    set_mode(actor, "E")
-    all_obs, all_actions, all_g, n = [], [], [], 0
-    while n < SOFT_Q_BIAS_STATES:
-        obs, _ = env.reset(seed=env_seed if n == 0 else None)
-        rewards, log_pis, done = [], [], False
-        while not done:
-            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], generator)
-            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
-                all_obs.append(obs.ravel())
-                all_actions.append(action[0])  # in [-1, 1], as the critic sees actions
-            obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action[0].cpu().numpy()))
-            rewards.append(float(reward))
-            log_pis.append(log_pi)
-            done = terminated or truncated
-        bonuses = (-alpha * torch.cat(log_pis)).cpu().numpy()
-        all_g.append(soft_returns(rewards, bonuses, args.gamma, same_step=True)[:SOFT_Q_BIAS_CUTOFF])
-        n += len(all_g[-1])
-        if stop is not None and stop.received:
-            return {}
-    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
-    q = qf.critic_i_q(obs, torch.stack(all_actions), args.critic_modes[0]).mean(0)
-    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
-
-
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side warm-up count (of updates, here) read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
-    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
-    options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
-    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
-
-
-def cudagraph_warmups(args: Args) -> tuple[int, int]:
-    """CudaGraphModule's `warmup` for the critic step and the actor step under --cudagraphs: the call that records
-    each, once every graph its calls need is compiled (the first calls may compile up to three per step) and past
-    BatchRenorm's warm-up switch, whose recorded branch every replay repeats. The critic's count, and that of an actor
-    whose Actor-I runs in E, reach --brn-warmup-steps within as many critic steps; an actor whose Actor-I runs in T
-    counts actor steps, so a critic step whose Actor-II runs that actor in T waits policy_delay times as long."""
-    brn = args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0
-    return 10 + brn * (args.policy_delay if args.actor_modes == "TT" else 1), 10 + brn
-
-
-def norm_config(args: Args, kind: NormKind) -> NormConfig:
-    # BatchRenorm's warm-up counts updates, which update_critic and update_actor count (count_warmup)
-    return NormConfig(
-        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax, "updates"
-    )
-
-
-def package_versions() -> dict[str, str]:
-    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
-
-
-def main(args: Args) -> dict:
-    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    show_warnings_once()
-    args, ckpt = resume_args(args)
-    check_args(args)
-    if args.cudagraphs and not args.compile:
-        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
-    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
-        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
-        print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
-            file=sys.stderr,
-        )
-    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
-    run_name = os.path.basename(run_dir)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
-    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
-    if not ckpt:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
-
-    env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000, apart from training's, where the authors' CrossQ/train.py seeds it with
-    # the run's seed (make_vec_env(..., seed=seed)). Kept: another seed would change every archived evaluation
-    eval_env = make_env(
-        args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
-    )
-
-    bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
-    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
-    qf = TwinCritic(env, args.critic_width, norm_config(args, args.critic_norm)).to(device)
-    q_optimizer = make_optimizer(qf.parameters(), args, args.q_lr)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
-    target_entropy = -float(math.prod(env.action_space.shape))
-    log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
-    alpha = log_alpha.detach().exp()
-    capturable = args.cudagraphs and torch.cuda.is_available()
-    # CrossQ: the temperature learns at the actor's rate
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.policy_lr, capturable=capturable) if args.autotune else None
-    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
-
-    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
-    # --cudagraphs each whole step (optimizer included) recorded on its tenth call (under brn after BatchRenorm's
-    # warm-up, cudagraph_warmups) and replayed after that.
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, actor, qf, alpha, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(
-            data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, args, actor_step_passes
-        )
-
-    if args.cudagraphs:
-        from tensordict.nn import CudaGraphModule
-
-        critic_warmup, actor_warmup = cudagraph_warmups(args)
-        critic_step, actor_step = CudaGraphModule(critic_step, warmup=critic_warmup), CudaGraphModule(actor_step, warmup=actor_warmup)
-
-    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
-    metrics: dict[str, torch.Tensor] = {}
-    objects = {"actor": actor, "qf": qf, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
-    objects |= {"log_alpha": log_alpha, "alpha": alpha} | ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {})
-    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
-
-    def diverged(step: int, what: str) -> None:
-        summary["steps"], summary["status"] = step, "diverged"
-        print(f"diverged at step {step}: {what} is not finite", file=sys.stderr)
-
-    start_step, eval_due = 0, False
-    if ckpt:
-        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
-        start_step, summary, metrics = ckpt["step"], loop["summary"], loop["metrics"]
-        start_time, update_start, eval_time = restore_clock(loop["clock"])
-        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
-        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
-    else:
-        obs, _ = env.reset(seed=args.seed)
-    progress = Progress(args.total_timesteps, start_step)
-    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
-    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
-
-    def checkpoint() -> str:
-        loop = {"summary": summary, "metrics": metrics, "clock": clock_state(start_time, update_start, eval_time), "eval_due": eval_due}
-        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
-
-    def evaluation() -> bool:
-        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
-        and the resumed run evaluates again). A non-finite return marks the run diverged."""
-        nonlocal eval_time
-        t = time.time()
-        result = evaluate(actor, eval_env, args, device, stop)
-        if not stop.received:
-            result |= estimate_soft_q_bias(actor, qf, bias_env, alpha.item(), summary["steps"], args, device, stop)
-        eval_time += (time.time() - t) if update_start else 0.0
-        if stop.received:
-            return False
-        for k, v in result.items():
-            writer.add_scalar(k, v, summary["steps"] - 1)
-        ret = result["eval/episodic_return"]
-        if not math.isfinite(ret):
-            diverged(summary["steps"], "the evaluation return")
-            return True
-        summary["final_eval_return"] = ret
-        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
-        progress.write(
-            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
-        )
-        return True
-
-    stop = StopSignals()
-    try:
-        if eval_due:
-            eval_due = not evaluation()
-        steps = range(start_step, args.total_timesteps) if summary["status"] == "running" else range(0)  # not after a diverged one
-        for global_step in steps:
-            # ALGO LOGIC: put action logic here (acting never updates running statistics). The buffer and the
-            # critic get actions in [-1, 1], the environment in its own units (SB3's scale/unscale_action).
-            if global_step < args.learning_starts:
-                env_action = env.action_space.sample()
-                action = scale_action(env.action_space, env_action)
-            else:
-                set_mode(actor, "E")
-                with torch.no_grad():
-                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
-                action = action[0].cpu().numpy()
-                # the action is on the host anyway: a NaN policy stops here instead of reaching the simulator
-                if not np.isfinite(action).all():
-                    diverged(global_step, "the policy's action")
-                    break
-                env_action = unscale_action(env.action_space, action)
-
-            next_obs, reward, terminated, truncated, info = env.step(env_action)
-            if "episode" in info:
-                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
-                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
-                progress.last_return = float(info["episode"]["r"])
-            # a truncated step stores its real next observation and bootstraps through it
-            rb.add(obs, action, reward, next_obs, terminated)
-            obs = env.reset()[0] if terminated or truncated else next_obs
-
-            # ALGO LOGIC: training
-            if global_step >= args.learning_starts:
-                if update_start is None:
-                    update_start = time.time()
-                data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
-                summary["updates"] += 1
-                if summary["updates"] % args.policy_delay == 0:
-                    mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                    metrics |= actor_step(data, mix)  # update_actor
-
-                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
-                    values = {k: v.item() for k, v in metrics.items()} | {"losses/alpha": alpha.item()}
-                    for k, v in values.items():
-                        writer.add_scalar(k, v, global_step)
-                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
-                    if not all(math.isfinite(v) for v in values.values()):
-                        diverged(global_step + 1, "a loss or Q value")
-                        break
-
-            summary["steps"] = global_step + 1
-            progress.step(summary["steps"])
-            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
-                eval_due = not evaluation()
-                if summary["status"] == "diverged":
-                    break
-            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
-            stopping = stop.received  # read once: a signal arriving now is handled after the next step
-            if stopping or due:
-                path = checkpoint()
-            if stopping:
-                summary["status"] = "interrupted"
-                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
-                break
-        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
-            if args.checkpoint_freq or eval_due:
-                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
-            if summary["status"] == "running":
-                summary["status"] = "interrupted" if eval_due else "completed"
-    except KeyboardInterrupt:
-        summary["status"] = "interrupted"
-    finally:
-        stop.restore()
-        now = time.time()
-        summary["wall_time_s"] = now - start_time
-        update_time = now - update_start - eval_time if update_start else 0.0
-        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        if args.save_model:
-            torch.save(
-                {"actor": actor.state_dict(), "qf": qf.state_dict(), "log_alpha": log_alpha.detach()},
-                os.path.join(run_dir, "model.pt"),
-            )
-        env.close()
-        eval_env.close()
-        bias_env.close()
-        writer.close()
-    summary["run_dir"] = run_dir
-    return summary
 
 
 if __name__ == "__main__":
