@@ -293,14 +293,32 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
 
 
 def norm_config(args: Args, kind: NormKind) -> "NormConfig":
-    # BatchRenorm's warm-up counts updates, which update_critic and update_actor count (count_warmup)
+    # BatchRenorm's warm-up counts updates, which update_steps' update_critic and update_actor count (count_warmup)
     return NormConfig(
         kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax, "updates"
     )
 
 
-def critic_passes(data: Batch, actor: Actor, qf: TwinCritic, alpha: torch.Tensor, args: Args) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+class Nets(NamedTuple):
+    actor: Actor
+    qf: TwinCritic  # the twin critics Q1, Q2; no target network, so Critic-III runs on them too
+
+
+class Temperature(NamedTuple):
+    log_alpha: torch.Tensor  # what the temperature loss trains
+    alpha: torch.Tensor  # exp(log_alpha), a device tensor refreshed after each temperature step
+    target_entropy: float
+
+
+class Optimizers(NamedTuple):
+    actor: torch.optim.Optimizer
+    qf: torch.optim.Optimizer
+    alpha: torch.optim.Optimizer | None  # None without --autotune
+
+
+def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -> dict[str, torch.Tensor]:
+    """The critic update's passes (Actor-II, Critic-III, Critic-II), its loss and the loss's gradients."""
+    actor, qf = nets
     with torch.no_grad():
         # Actor-II: the current policy's next action. (The authors' mode-study code keeps a T-mode Actor-II's
         # running-statistics update only when Actor-I is E; here every T pass moves them, as DESIGN.md says.)
@@ -328,36 +346,10 @@ def critic_passes(data: Batch, actor: Actor, qf: TwinCritic, alpha: torch.Tensor
     return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
 
 
-def update_critic(
-    data: Batch, actor: Actor, qf: TwinCritic, alpha: torch.Tensor, q_optimizer: torch.optim.Optimizer, args: Args, passes=critic_passes
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, actor, qf, alpha, args)
-    q_optimizer.step()
-    # BatchRenorm's warm-up counts the T passes whose running statistics CrossQ's code keeps (see the docstring at the
-    # top): the critic's Critic-II/III here, and Actor-II for an actor whose Actor-I runs in E (the authors' _train
-    # keeps a T Actor-II's update only then)
-    if "T" in args.critic_modes[1:]:
-        count_warmup(qf)
-    if args.actor_modes == "ET":
-        count_warmup(actor)
-    return metrics
-
-
-def actor_passes(
-    data: Batch,
-    mix: Batch | None,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    target_entropy: float,
-    tune_alpha: bool,
-    args: Args,
-) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its losses and their gradients: under --compile, one graph (see update_critic)."""
+def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature: Temperature, args: Args) -> dict[str, torch.Tensor]:
+    """The actor update's passes (Actor-I, Critic-I), the actor and temperature losses and their gradients."""
+    actor, qf = nets
+    log_alpha, alpha, target_entropy = temperature
     # Actor-I: a'_t ~ pi(s_t), reparameterized
     set_mode(actor, args.actor_modes[0])
     pi, log_pi = actor.sample(data.obs)
@@ -367,8 +359,8 @@ def actor_passes(
     # update of a T-mode Critic-I pass; here a T pass always moves them, as in every script.)
     set_mode(qf, args.critic_modes[0])
     obs, actions = data.obs, pi
-    if mix is not None:
-        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
+    if buffer_x is not None:
+        obs, actions = torch.cat([obs, buffer_x.obs]), torch.cat([pi, buffer_x.actions])
     q_pi = qf(obs, actions)[:, : len(pi)].min(0).values
     qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
     actor_loss = (alpha * log_pi - q_pi).mean()
@@ -378,7 +370,7 @@ def actor_passes(
         "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
         "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
     }
-    if not tune_alpha:
+    if not args.autotune:
         actor_loss.backward(inputs=list(actor.parameters()))
         return metrics
     # the temperature loss reuses Actor-I's log-probabilities: no second actor pass. alpha * (H - H_target), as the
@@ -390,41 +382,59 @@ def actor_passes(
     return metrics | {"losses/alpha_loss": alpha_loss.detach()}
 
 
-def update_actor(
-    data: Batch,
-    mix: Batch | None,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    actor_optimizer: torch.optim.Optimizer,
-    alpha_optimizer: torch.optim.Optimizer | None,
-    target_entropy: float,
-    args: Args,
-    passes=actor_passes,
-) -> dict[str, torch.Tensor]:
-    """One actor step (and temperature step), the optimizers eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    if alpha_optimizer is not None:
-        alpha_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
-    actor_optimizer.step()
-    if args.actor_modes[0] == "T":  # the actor's warm-up counts its own updates (see update_critic)
-        count_warmup(actor)
-    if alpha_optimizer is not None:
-        alpha_optimizer.step()
-        alpha.copy_(log_alpha.detach().exp())
-    return metrics
+def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, args: Args, backend: str = "inductor"):
+    """The two update steps main calls, update_critic(data) and update_actor(data, buffer_x): each zeroes the
+    gradients, computes them, steps its optimizers and counts BatchRenorm's warm-up. The one place where --compile and
+    --cudagraphs act: under --compile each step's gradients function is one torch.compile graph, and the optimizers
+    step eagerly around it (dynamo cannot trace them without a graph break); under --cudagraphs each whole step is a
+    CUDA graph, recorded on the call cudagraph_warmups names and replayed after that. backend: torch.compile's (the
+    tests compile with lighter ones)."""
+    critic_grads, actor_grads = critic_gradients, actor_gradients
+    if args.compile:
+        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+
+    def update_critic(data: Batch) -> dict[str, torch.Tensor]:
+        optimizers.qf.zero_grad(set_to_none=True)
+        metrics = critic_grads(data, nets, temperature.alpha, args)
+        optimizers.qf.step()
+        # BatchRenorm's warm-up counts the T passes whose running statistics CrossQ's code keeps (see the docstring at
+        # the top): the critic's Critic-II/III here, and Actor-II for an actor whose Actor-I runs in E (the authors'
+        # _train keeps a T Actor-II's update only then)
+        if "T" in args.critic_modes[1:]:
+            count_warmup(nets.qf)
+        if args.actor_modes == "ET":
+            count_warmup(nets.actor)
+        return metrics
+
+    def update_actor(data: Batch, buffer_x: Batch | None) -> dict[str, torch.Tensor]:
+        optimizers.actor.zero_grad(set_to_none=True)
+        if optimizers.alpha is not None:
+            optimizers.alpha.zero_grad(set_to_none=True)
+        metrics = actor_grads(data, buffer_x, nets, temperature, args)
+        optimizers.actor.step()
+        if args.actor_modes[0] == "T":  # the actor's warm-up counts its own updates (see update_critic)
+            count_warmup(nets.actor)
+        if optimizers.alpha is not None:
+            optimizers.alpha.step()
+            temperature.alpha.copy_(temperature.log_alpha.detach().exp())
+        return metrics
+
+    if args.cudagraphs:
+        from tensordict.nn import CudaGraphModule
+
+        critic_warmup, actor_warmup = cudagraph_warmups(args)
+        update_critic = CudaGraphModule(update_critic, warmup=critic_warmup)
+        update_actor = CudaGraphModule(update_actor, warmup=actor_warmup)
+    return update_critic, update_actor
 
 
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side warm-up count (of updates, here) read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
+def compile_gradients(gradients, backend: str = "inductor"):
+    """A gradients function under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each
+    backward traced into it (trace_autograd_ops) and BatchRenorm's host-side warm-up count (of updates, here) read as
+    an integer input rather than a constant to recompile on."""
     # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
     options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    compiled = torch.compile(gradients, fullgraph=True, backend=backend, options=options)
     return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
 
 
@@ -439,12 +449,12 @@ def cudagraph_warmups(args: Args) -> tuple[int, int]:
 
 
 @torch.no_grad()
-def evaluate(actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: "StopSignals | None" = None) -> dict[str, float]:
+def evaluate(actor: Actor, env: gym.Env, episodes: int, device: torch.device, stop: "StopSignals | None" = None) -> dict[str, float]:
     """Deterministic episodes, every network in E mode: their mean return. A stop signal ends the evaluation at the
     next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
     set_mode(actor, "E")
     episode_returns = []
-    for _ in range(args.eval_episodes):
+    for _ in range(episodes):
         obs, _ = env.reset()
         ret, done = 0.0, False
         while not done:
@@ -511,47 +521,30 @@ def main(args: Args) -> dict:
 
     actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
     qf = TwinCritic(env, args.critic_width, norm_config(args, args.critic_norm)).to(device)
-    q_optimizer = make_optimizer(qf.parameters(), args, args.q_lr)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
-    target_entropy = -float(math.prod(env.action_space.shape))
+    nets = Nets(actor, qf)
     log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
-    alpha = log_alpha.detach().exp()
-    capturable = args.cudagraphs and torch.cuda.is_available()
-    # CrossQ: the temperature learns at the actor's rate
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.policy_lr, capturable=capturable) if args.autotune else None
+    temperature = Temperature(log_alpha, log_alpha.detach().exp(), target_entropy=-float(math.prod(env.action_space.shape)))
+    capturable = args.cudagraphs and torch.cuda.is_available()  # see make_optimizer
+    optimizers = Optimizers(
+        actor=make_optimizer(actor.parameters(), args, args.policy_lr),
+        qf=make_optimizer(qf.parameters(), args, args.q_lr),
+        # CrossQ: the temperature learns at the actor's rate
+        alpha=torch.optim.Adam([log_alpha], lr=args.policy_lr, capturable=capturable) if args.autotune else None,
+    )
     rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+    update_critic, update_actor = update_steps(nets, optimizers, temperature, args)  # eager, --compile or --cudagraphs
 
-    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
-    # --cudagraphs each whole step (optimizer included) recorded on its tenth call (under brn after BatchRenorm's
-    # warm-up, cudagraph_warmups) and replayed after that.
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, actor, qf, alpha, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(
-            data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, args, actor_step_passes
-        )
-
-    if args.cudagraphs:
-        from tensordict.nn import CudaGraphModule
-
-        critic_warmup, actor_warmup = cudagraph_warmups(args)
-        critic_step, actor_step = CudaGraphModule(critic_step, warmup=critic_warmup), CudaGraphModule(actor_step, warmup=actor_warmup)
-
-    saved = {"actor": actor, "qf": qf, "q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}  # what a checkpoint holds
-    saved |= {"log_alpha": log_alpha, "alpha": alpha} | ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {})
+    saved = {"actor": actor, "qf": qf, "q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}  # what a checkpoint holds
+    saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha} | ({"alpha_optimizer": optimizers.alpha} if args.autotune else {})
     saved |= {"buffer": rb}
     run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
     obs, _ = env.reset(seed=None if run.resumed else args.seed)  # a resumed env's RNG goes on as saved; its episode restarts
     metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
 
     def evaluation() -> dict[str, float]:
-        result = evaluate(actor, eval_env, args, device, run.stop)
-        return result | estimate_soft_q_bias(actor, qf, bias_env, alpha.item(), run.summary["steps"], args, device, run.stop)
+        result = evaluate(actor, eval_env, args.eval_episodes, device, run.stop)
+        alpha = temperature.alpha.item()
+        return result | estimate_soft_q_bias(actor, qf, bias_env, alpha, run.summary["steps"], args, device, run.stop)
 
     with run.start(saved, env_generators(env, eval_env)):
         if run.evaluation_due():  # a resumed run first repeats an evaluation that a stop signal cut short
@@ -582,13 +575,13 @@ def main(args: Args) -> dict:
             # ALGO LOGIC: training (from step learning_starts on); the actor every --policy-delay critic updates
             if global_step >= args.learning_starts:
                 data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
+                metrics |= update_critic(data)
                 run.summary["updates"] += 1
                 if run.summary["updates"] % args.policy_delay == 0:
-                    mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                    metrics |= actor_step(data, mix)  # update_actor
+                    buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    metrics |= update_actor(data, buffer_x)
                 if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
-                    run.log_metrics(global_step, metrics | {"losses/alpha": alpha})
+                    run.log_metrics(global_step, metrics | {"losses/alpha": temperature.alpha})
 
             if run.evaluation_due():  # every --eval-freq steps, and after the last
                 run.log_evaluation(evaluation())

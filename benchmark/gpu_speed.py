@@ -8,7 +8,7 @@ Each script's update steps are built as its main builds them: its networks at th
 MLP scripts at Humanoid-v4's observation and action sizes, DrQ-v2 at 84x84 frame stacks and 6 actions, SD-SAC at
 Pong's), its optimizers, its update functions, and for the variants the script's own compile_passes (--compile)
 and tensordict's CudaGraphModule around each whole update step (--cudagraphs, the MLP scripts only: DrQ-v2 and
-SD-SAC have no such flag; sac_mabn.py's update_steps makes both choices itself); CrossQ's BatchRenorm past its warm-up (--brn-warmup-steps 0), as for most of a run.
+SD-SAC have no such flag; sac_mabn.py's and crossq_mabn.py's update_steps make both choices themselves); CrossQ's BatchRenorm past its warm-up (--brn-warmup-steps 0), as for most of a run.
 One "update" is what the training loop does for one environment step after
 learning-starts: the critic step, the actor steps that are due, the target update (DrQ-v2: one `update`; SD-SAC:
 one critic and one actor step). The batches are random tensors already on the device, so replay sampling is left
@@ -82,7 +82,7 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
             )
         q_lr, policy_lr = (args.learning_rate, args.learning_rate) if name == "ddpg" else (args.q_lr, args.policy_lr)
         q_opt, actor_opt = m.make_optimizer(qf.parameters(), args, q_lr), m.make_optimizer(actor.parameters(), args, policy_lr)
-        critic_passes, actor_passes = (None, None) if name == "sac" else (wrap(m.critic_passes), wrap(m.actor_passes))
+        critic_passes, actor_passes = (None, None) if name in ("sac", "crossq") else (wrap(m.critic_passes), wrap(m.actor_passes))
         if name == "ddpg":
             actor_target, qf_target = m.copy.deepcopy(actor).requires_grad_(False), m.copy.deepcopy(qf).requires_grad_(False)
 
@@ -99,14 +99,9 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
             alpha_opt = torch.optim.Adam([log_alpha], lr=1e-3, capturable=capturable)
             target_entropy = -float(act_dim)
 
-            def critic_step(data):
-                return m.update_critic(data, actor, qf, alpha, q_opt, args, critic_passes)
-
-            def actor_step(data, mix):
-                return m.update_actor(data, mix, actor, qf, log_alpha, alpha, actor_opt, alpha_opt, target_entropy, args, actor_passes)
-
-        if name == "sac":  # its update_steps makes the eager / --compile / --cudagraphs choice itself
-            nets, optimizers = m.Nets(actor, qf, qf_target), m.Optimizers(actor_opt, q_opt, alpha_opt)
+        if name in ("sac", "crossq"):  # their update_steps make the eager / --compile / --cudagraphs choice themselves
+            nets = m.Nets(actor, qf, qf_target) if name == "sac" else m.Nets(actor, qf)
+            optimizers = m.Optimizers(actor_opt, q_opt, alpha_opt)
             critic_step, actor_step = m.update_steps(nets, optimizers, m.Temperature(log_alpha, alpha, target_entropy), args, backend)
         elif graphed:
             from tensordict.nn import CudaGraphModule

@@ -102,6 +102,14 @@ def sac_steps(a, compiled: bool, backend: str = "inductor") -> tuple:
     return m.update_steps(nets, optimizers, temperature, dataclasses.replace(a.args, compile=compiled), backend)
 
 
+def crossq_steps(a, compiled: bool, backend: str = "inductor") -> tuple:
+    """crossq_mabn.py's update_critic(data) and update_actor(data, buffer_x), eager or compiled, as its main builds them."""
+    m = a.m
+    temperature = m.Temperature(a.log_alpha, a.alpha, -2.0)
+    nets, optimizers = m.Nets(a.actor, a.qf), m.Optimizers(a.actor_opt, a.q_opt, a.alpha_opt)
+    return m.update_steps(nets, optimizers, temperature, dataclasses.replace(a.args, compile=compiled), backend)
+
+
 def warmup_steps(a) -> int:
     """Steps until each update step has run twice: BatchRenorm's warm-up count is a constant in the first graph and an
     integer input from the second on (dynamo's automatic dynamic), a recompile within the first updates."""
@@ -110,7 +118,7 @@ def warmup_steps(a) -> int:
 
 def train(name: str, a, passes: tuple, steps: range, g: torch.Generator, after_warmup=None) -> list[dict]:
     """The training loop's update schedule: acting (actor in E), the critic step, the actor steps, the target update,
-    and after the warm-up an evaluation (every network in E). passes: the steps' passes (for sac_mabn.py its steps,
+    and after the warm-up an evaluation (every network in E). passes: the steps' passes (for sac_mabn.py and crossq_mabn.py their steps,
     update_critic and update_actor)."""
     m, args, out = a.m, a.args, []
     for step in steps:
@@ -130,9 +138,10 @@ def train(name: str, a, passes: tuple, steps: range, g: torch.Generator, after_w
                     metrics |= update_actor(data, None)
             m.update_target(a.qf, a.qf_target, args.tau, args.target_norm_stats)
         else:
-            metrics = m.update_critic(data, a.actor, a.qf, a.alpha, a.q_opt, args, passes[0])
+            update_critic, update_actor = passes
+            metrics = update_critic(data)
             if step % args.policy_delay == 0:
-                metrics |= m.update_actor(data, None, a.actor, a.qf, a.log_alpha, a.alpha, a.actor_opt, a.alpha_opt, -2.0, args, passes[1])
+                metrics |= update_actor(data, None)
         out.append({k: v.detach().clone() for k, v in metrics.items()})
         if step == steps[0] + warmup_steps(a) - 1 and after_warmup:
             after_warmup()
@@ -160,6 +169,8 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
     counters.clear()
     if name == "sac":
         passes, eager_passes = sac_steps(compiled, True, backend), sac_steps(eager, False)
+    elif name == "crossq":
+        passes, eager_passes = crossq_steps(compiled, True, backend), crossq_steps(eager, False)
     else:
         passes = (m.compile_passes(m.critic_passes, backend=backend), m.compile_passes(m.actor_passes, backend=backend))
         eager_passes = (m.critic_passes, m.actor_passes)
@@ -195,7 +206,7 @@ def test_batch_renorm_recompiles_once_when_its_warmup_ends(count):
 
     torch._dynamo.reset()
     counters.clear()
-    compiled, graphs = m.compile_passes(passes, backend="eager"), []
+    compiled, graphs = m.compile_gradients(passes, backend="eager"), []
     for step in range(8):
         x = torch.randn(B, 3) + step
         torch.testing.assert_close(compiled(net, x), passes(reference, x))

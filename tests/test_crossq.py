@@ -81,6 +81,16 @@ def build(norm: str = "bn", **overrides):
     )
 
 
+def update_steps(m, **given) -> tuple:
+    """crossq_mabn.py's update_critic(data) and update_actor(data, buffer_x), built as its main builds them from
+    build()'s networks, temperature and optimizers; `given` replaces some of them (actor=..., q_optimizer=...)."""
+    parts = {"actor": m.actor, "qf": m.qf, "log_alpha": m.log_alpha, "alpha": m.alpha, "target_entropy": -float(ACT_DIM)}
+    parts |= {"actor_optimizer": m.actor_opt, "q_optimizer": m.q_opt, "alpha_optimizer": m.alpha_opt} | given
+    temperature = cq.Temperature(parts["log_alpha"], parts["alpha"], parts["target_entropy"])
+    optimizers = cq.Optimizers(parts["actor_optimizer"], parts["q_optimizer"], parts["alpha_optimizer"])
+    return cq.update_steps(cq.Nets(parts["actor"], parts["qf"]), optimizers, temperature, m.args)
+
+
 def norm_layers(net: torch.nn.Module) -> list[torch.nn.Module]:
     return [m for m in net.modules() if isinstance(m, cq.MemberBatchNorm)]
 
@@ -128,11 +138,12 @@ def test_every_step_runs_in_its_mode(actor_modes, critic_modes, norm):
     expected += [("critic", "T", 2 * B)] if joint else [("critic", critic_modes[2], B), ("critic", critic_modes[1], B)]
     expected += [("actor", actor_modes[0], B), ("critic", critic_modes[0], B)]  # Actor-I, Critic-I
 
+    update_critic, update_actor = update_steps(m)
     actor_before = params(m.actor)
-    cq.update_critic(data, m.actor, m.qf, m.alpha, m.q_opt, m.args)
+    update_critic(data)
     assert all(torch.equal(a, b) for a, b in zip(actor_before, params(m.actor), strict=True)), "the critic step moved the actor"
     critic_before = params(m.qf)
-    metrics = cq.update_actor(data, None, m.actor, m.qf, m.log_alpha, m.alpha, m.actor_opt, m.alpha_opt, -float(ACT_DIM), m.args)
+    metrics = update_actor(data, None)
     assert all(torch.equal(a, b) for a, b in zip(critic_before, params(m.qf), strict=True)), "the actor step moved the critic"
     assert not all(torch.equal(a, b) for a, b in zip(actor_before, params(m.actor), strict=True)), "the actor step did nothing"
     assert all(p.requires_grad for p in m.qf.parameters())
@@ -159,8 +170,9 @@ def test_every_step_runs_in_its_mode(actor_modes, critic_modes, norm):
 @pytest.mark.parametrize("critic_modes", ["TTT", "TET", "TTE", "TEE"])
 def test_critic_i_mixed_rows_shape_only_the_statistics(critic_modes, norm):
     m = build(norm, critic_modes=critic_modes, critic_i_mix_ratio=2)
-    data, mix = random_batch(B, seed=1), random_batch(B // 2, seed=2)
-    cq.update_critic(data, m.actor, m.qf, m.alpha, m.q_opt, m.args)
+    data, buffer_x = random_batch(B, seed=1), random_batch(B // 2, seed=2)
+    update_critic, update_actor = update_steps(m)
+    update_critic(data)
     actor0, qf0 = copy.deepcopy(m.actor), copy.deepcopy(m.qf)
     passes = record_passes({"critic": m.qf})
     grads = []
@@ -171,7 +183,7 @@ def test_critic_i_mixed_rows_shape_only_the_statistics(critic_modes, norm):
     m.qf.net.net[-1].register_forward_hook(capture_grad)
     alpha = m.alpha.clone()
     torch.manual_seed(3)
-    metrics = cq.update_actor(data, mix, m.actor, m.qf, m.log_alpha, m.alpha, m.actor_opt, m.alpha_opt, -float(ACT_DIM), m.args)
+    metrics = update_actor(data, buffer_x)
 
     # Critic-I ran once, in T, on the actor rows plus batch_size // 2 buffer rows, and moved the stats
     assert [(p["batch"], p["training"][0], all(p["moved"])) for p in passes] == [(B + B // 2, True, True)]
@@ -184,7 +196,7 @@ def test_critic_i_mixed_rows_shape_only_the_statistics(critic_modes, norm):
     cq.set_mode(actor0, m.args.actor_modes[0])
     pi, log_pi = actor0.sample(data.obs)
     cq.set_mode(qf0, "T")
-    q = qf0(torch.cat([data.obs, mix.obs]), torch.cat([pi, mix.actions]))[:, :B].min(0).values
+    q = qf0(torch.cat([data.obs, buffer_x.obs]), torch.cat([pi, buffer_x.actions]))[:, :B].min(0).values
     assert torch.allclose(metrics["losses/actor_loss"], (alpha * log_pi - q).mean(), atol=1e-6)
 
 
@@ -201,7 +213,7 @@ def test_joint_pass_detaches_the_target_half():
 
         m.qf.register_forward_hook(count)
         torch.manual_seed(5)
-        metrics = cq.update_critic(random_batch(B, seed=1), m.actor, m.qf, m.alpha, m.q_opt, m.args)
+        metrics = update_steps(m)[0](random_batch(B, seed=1))
         results.append((calls, metrics["losses/qf_loss"], params(m.qf)))
     (joint_calls, joint_loss, joint_params), (two_calls, two_loss, two_params) = results
     assert joint_calls == [2 * B] and two_calls == [B, B]
@@ -287,7 +299,7 @@ def test_critic_target_and_loss_by_hand(critic_modes):
     policy = FixedPolicy(next_actions, next_log_pi)
     running = running_stats(m.qf)
     no_step = torch.optim.SGD(m.qf.parameters(), lr=0.0)  # keeps the parameters; the gradient stays in .grad
-    metrics = cq.update_critic(data, policy, m.qf, torch.tensor(0.3), no_step, m.args)
+    metrics = update_steps(m, actor=policy, alpha=torch.tensor(0.3), q_optimizer=no_step)[0](data)
     assert len(policy.fed) == 1 and torch.equal(policy.fed[0], data.next_obs)
 
     x, x_next = torch.cat([data.obs, data.actions], 1), torch.cat([data.next_obs, next_actions], 1)
@@ -321,9 +333,9 @@ def test_actor_and_temperature_losses_by_hand(critic_modes, mix, target_entropy)
     alpha = log_alpha.detach().exp()
     no_step = torch.optim.SGD(m.actor.parameters(), lr=0.0)
     torch.manual_seed(3)
-    metrics = cq.update_actor(
-        data, extra, m.actor, m.qf, log_alpha, alpha, no_step, torch.optim.Adam([log_alpha], lr=0.1), target_entropy, m.args
-    )
+    temperature = {"log_alpha": log_alpha, "alpha": alpha, "target_entropy": target_entropy}
+    _, update_actor = update_steps(m, **temperature, actor_optimizer=no_step, alpha_optimizer=torch.optim.Adam([log_alpha], lr=0.1))
+    metrics = update_actor(data, extra)
 
     torch.manual_seed(3)  # the same noise: Actor-I's sample
     cq.set_mode(actor0, m.args.actor_modes[0])
@@ -377,7 +389,7 @@ def test_evaluation_acts_deterministically_in_env_units_and_moves_nothing():
     with torch.no_grad():
         actor.net.net[-1].bias[0, 0, 0] = 1.5  # tanh(mean) far from 0, so that units matter
     before = {k: v.clone() for k, v in actor.state_dict().items()}
-    result = cq.evaluate(actor, env, args, torch.device("cpu"))
+    result = cq.evaluate(actor, env, args.eval_episodes, torch.device("cpu"))
     assert all(torch.equal(v, actor.state_dict()[k]) for k, v in before.items())
     assert len(env.steps) == 12 and result.keys() == {"eval/episodic_return"}
     obs = torch.as_tensor(np.array([s["obs"] for s in env.steps]), dtype=torch.float32)
@@ -431,9 +443,13 @@ def test_training_loop_storage_scaling_acting_and_policy_delay(tmp_path, monkeyp
             critic_max.append(actions.detach().abs().max().item())
             return super().forward(obs, actions)
 
-    update_critic, update_actor = cq.update_critic, cq.update_actor
-    monkeypatch.setattr(cq, "update_critic", lambda *a: calls.append("critic") or update_critic(*a))
-    monkeypatch.setattr(cq, "update_actor", lambda *a: calls.append("actor") or update_actor(*a))
+    real_update_steps = cq.update_steps
+
+    def recording_update_steps(*a):
+        update_critic, update_actor = real_update_steps(*a)
+        return (lambda *d: calls.append("critic") or update_critic(*d)), (lambda *d: calls.append("actor") or update_actor(*d))
+
+    monkeypatch.setattr(cq, "update_steps", recording_update_steps)
     for name, cls in (("ReplayBuffer", RecordingBuffer), ("Actor", RecordingActor), ("TwinCritic", RecordingCritic)):
         monkeypatch.setattr(cq, name, cls)
     if "CrossQTestHopper-v0" not in gym.registry:
@@ -464,31 +480,25 @@ def test_main_tunes_alpha_toward_minus_the_action_dim_at_the_actors_rate(tmp_pat
     # defaults, so they are set apart here); the target entropy +|A| instead of -|A|, or -1 whatever |A|; the critics'
     # optimizer on --policy-lr or the actor's on --q-lr; an optimizer given another network's parameters
     seen = {}
-    real_critic, real_actor = cq.update_critic, cq.update_actor
+    real_update_steps = cq.update_steps
 
-    def update_critic(data, actor, qf, alpha, q_optimizer, *a):
-        seen["critic"] = (qf, q_optimizer)
-        return real_critic(data, actor, qf, alpha, q_optimizer, *a)
+    def update_steps(nets, optimizers, temperature, args):
+        seen.update(nets=nets, optimizers=optimizers, temperature=temperature)
+        return real_update_steps(nets, optimizers, temperature, args)
 
-    def update_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a):
-        seen["actor"] = (actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy)
-        return real_actor(data, mix, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a)
-
-    monkeypatch.setattr(cq, "update_critic", update_critic)
-    monkeypatch.setattr(cq, "update_actor", update_actor)
+    monkeypatch.setattr(cq, "update_steps", update_steps)
     if "CrossQTestHopper-v0" not in gym.registry:
         gym.register("CrossQTestHopper-v0", entry_point=make_test_hopper)
     monkeypatch.chdir(tmp_path)
     args = cq.Args(env_id="CrossQTestHopper-v0", total_timesteps=13, learning_starts=10, batch_size=8, actor_hidden=(8, 8), critic_width=8)
     args.policy_lr, args.q_lr, args.eval_freq, args.eval_episodes, args.checkpoint_freq = 2e-4, 5e-4, 1000, 1, 0
     assert cq.main(args)["status"] == "completed"
-    qf, q_optimizer = seen["critic"]
-    actor, actor_optimizer, log_alpha, alpha_optimizer, target_entropy = seen["actor"]
-    assert target_entropy == -3.0  # -|A|: Hopper has 3 torques
+    (actor, qf), optimizers, temperature = seen["nets"], seen["optimizers"], seen["temperature"]
+    assert temperature.target_entropy == -3.0  # -|A|: Hopper has 3 torques
     for optimizer, params, lr in (
-        (q_optimizer, qf.parameters(), 5e-4),
-        (actor_optimizer, actor.parameters(), 2e-4),
-        (alpha_optimizer, [log_alpha], 2e-4),  # CrossQ (and SB3): the entropy coefficient learns at the actor's rate
+        (optimizers.qf, qf.parameters(), 5e-4),
+        (optimizers.actor, actor.parameters(), 2e-4),
+        (optimizers.alpha, [temperature.log_alpha], 2e-4),  # CrossQ (and SB3): the entropy coefficient learns at the actor's rate
     ):
         (group,) = optimizer.param_groups
         assert isinstance(optimizer, torch.optim.Adam) and group["lr"] == lr
@@ -643,12 +653,13 @@ def test_brn_warmup_counts_updates_as_crossqs_code(actor_modes, critic_modes):
     now = {"actor": 0, "critic": 0}  # the reference counts while an update runs
     seen = []
     record_brn_branches({"actor": m.actor, "critic": m.qf}, seen, lambda: dict(now))
+    update_critic, update_actor = update_steps(m)
     for i, (update, actor_count, critic_count) in enumerate(expected):
         data = random_batch(B, seed=i)
         if update == "critic":
-            cq.update_critic(data, m.actor, m.qf, m.alpha, m.q_opt, m.args)
+            update_critic(data)
         else:
-            cq.update_actor(data, None, m.actor, m.qf, m.log_alpha, m.alpha, m.actor_opt, m.alpha_opt, -float(ACT_DIM), m.args)
+            update_actor(data, None)
         now = {"actor": actor_count, "critic": critic_count}
         for name, net in (("actor", m.actor), ("critic", m.qf)):
             counts = {(layer.host_steps, int(layer.num_batches_tracked)) for layer in brn_layers(net)}
@@ -671,10 +682,11 @@ def test_cudagraphs_record_each_step_past_every_warmup_switch(actor_modes, criti
     state = ("actor", "qf", "q_opt", "actor_opt", "log_alpha", "alpha", "alpha_opt")
 
     def step(kind: str, data) -> None:
+        update_critic, update_actor = update_steps(m)  # on m's networks of now (a copy of them restored below)
         if kind == "critic":
-            cq.update_critic(data, m.actor, m.qf, m.alpha, m.q_opt, m.args)
+            update_critic(data)
         else:
-            cq.update_actor(data, None, m.actor, m.qf, m.log_alpha, m.alpha, m.actor_opt, m.alpha_opt, -float(ACT_DIM), m.args)
+            update_actor(data, None)
 
     branches, calls = {}, {"critic": 0, "actor": 0}
     for n in range(1, record["critic"] + record["actor"] * delay + 1):
