@@ -143,6 +143,483 @@ class Args:
     shapes the run (env, sizes, norms, modes, ...) is refused"""
 
 
+def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
+    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
+    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+
+
+def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
+    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
+    if video_dir:
+        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
+    env = gym.wrappers.RecordEpisodeStatistics(env)
+    env.action_space.seed(seed)
+    return env
+
+
+class Actor(nn.Module):
+    """Deterministic policy mu(s), tanh-squashed to the action bounds."""
+
+    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
+        self.net = MLP(obs_dim, hidden, act_dim, norm)
+        high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
+        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
+        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs)[0]) * self.action_scale + self.action_bias
+
+
+class Critic(nn.Module):
+    """Q(s, a) -> [B]."""
+
+    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
+        self.net = MLP(in_dim, hidden, 1, norm)
+        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, actions], dim=1))[0, :, 0]
+
+    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
+        """Q(s, a) as Critic-I computes it, moving no running statistic: in E with the running statistics, in T
+        with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        x = torch.cat([obs, actions], dim=1)
+        if letter == "T":
+            return self.net.with_batch_stats(x, self.critic_i_batch)[0, :, 0]
+        set_mode(self, "E")
+        return self.net(x)[0, :, 0]
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    terminations: torch.Tensor
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions on the training device; sampling never leaves the device."""
+
+    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.size, self.pos, self.full, self.device = size, 0, False, device
+        self.obs = torch.empty(size, obs_dim, device=device)
+        self.next_obs = torch.empty(size, obs_dim, device=device)
+        self.actions = torch.empty(size, act_dim, device=device)
+        self.rewards = torch.empty(size, device=device)
+        self.terminations = torch.empty(size, device=device)
+
+    def __len__(self) -> int:
+        return self.size if self.full else self.pos
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
+        i = self.pos
+        self.obs[i] = torch.as_tensor(obs.ravel())
+        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
+        self.actions[i] = torch.as_tensor(action.ravel())
+        self.rewards[i] = float(reward)
+        self.terminations[i] = float(terminated)
+        self.pos = (i + 1) % self.size
+        self.full = self.full or self.pos == 0
+
+    def state_dict(self) -> dict:
+        """The filled part only."""
+        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
+        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pos, self.full = state["pos"], state["full"]
+        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
+            getattr(self, k)[: len(state[k])] = state[k]
+
+    def sample(self, n: int) -> Batch:
+        idx = torch.randint(len(self), (n,), device=self.device)
+        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
+
+
+def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr, foreach=True)
+    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
+    return torch.optim.Adam(params, lr=lr, fused=True, capturable=args.cudagraphs and torch.cuda.is_available())
+
+
+def norm_config(args: Args, kind: NormKind) -> "NormConfig":
+    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+
+
+def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
+    """TD3's target policy smoothing (Fujimoto et al., 2018, eq. 14): clipped Gaussian noise on the target action, kept
+    in the action bounds. DDPG has none: its Critic-III batch (s', mu'(s')) then lies on the graph of mu', and BN in T
+    normalizes it with that degenerate batch's statistics (docs/small-scale/README.md, LQR)."""
+    noise = (torch.randn_like(actions) * args.target_policy_noise).clamp(-args.target_noise_clip, args.target_noise_clip)
+    low, high = actor.action_bias - actor.action_scale, actor.action_bias + actor.action_scale
+    return torch.maximum(torch.minimum(actions + noise * actor.action_scale, high), low)
+
+
+def critic_passes(data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, args: Args) -> dict[str, torch.Tensor]:
+    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+    with torch.no_grad():
+        # Actor-II: the target actor's next action
+        set_mode(actor_target, args.actor_modes[1])
+        next_actions = actor_target(data.next_obs)
+        if args.target_policy_noise > 0:
+            next_actions = smoothed(next_actions, actor_target, args)
+        # Critic-III: y = r + gamma * (1 - done) * Q_target(s', mu'(s'))
+        set_mode(qf_target, args.critic_modes[2])
+        target = data.rewards + args.gamma * (1 - data.terminations) * qf_target(data.next_obs, next_actions)
+    # Critic-II: regress on the buffer's (s_t, a_t)
+    set_mode(qf, args.critic_modes[1])
+    q = qf(data.obs, data.actions)
+    qf_loss = (q - target).square().mean()
+    qf_loss.backward(inputs=list(qf.parameters()))
+    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
+
+
+def update_critic(
+    data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, q_optimizer: torch.optim.Optimizer, args: Args, passes=critic_passes
+) -> dict[str, torch.Tensor]:
+    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
+    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
+    q_optimizer.zero_grad(set_to_none=True)
+    metrics = passes(data, actor_target, qf, qf_target, args)
+    q_optimizer.step()
+    return metrics
+
+
+def actor_passes(data: Batch, mix: Batch | None, actor: Actor, qf: Critic, args: Args) -> dict[str, torch.Tensor]:
+    """The actor update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+    # Actor-I: a'_t = mu(s_t)
+    set_mode(actor, args.actor_modes[0])
+    pi = actor(data.obs)
+    # Critic-I: Q(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
+    # batch statistics. Only the actor's parameters get gradients (backward(inputs=...)), so
+    # autograd skips the critic's weight gradients.
+    set_mode(qf, args.critic_modes[0])
+    obs, actions = data.obs, pi
+    if mix is not None:
+        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
+    actor_loss = -qf(obs, actions)[: len(pi)].mean()
+    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
+    actor_loss.backward(inputs=list(actor.parameters()))
+    return {
+        "losses/actor_loss": actor_loss.detach(),
+        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
+        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
+        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
+    }
+
+
+def update_actor(
+    data: Batch, mix: Batch | None, actor: Actor, qf: Critic, actor_optimizer: torch.optim.Optimizer, args: Args, passes=actor_passes
+) -> dict[str, torch.Tensor]:
+    """One actor step, the optimizer eager around `passes` as in update_critic."""
+    actor_optimizer.zero_grad(set_to_none=True)
+    metrics = passes(data, mix, actor, qf, args)
+    actor_optimizer.step()
+    return metrics
+
+
+def compile_passes(passes, backend: str = "inductor"):
+    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
+    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
+    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
+    breaks do not depend on the backend.)"""
+    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
+    options = {"fallback_random": True} if backend == "inductor" else None
+    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
+
+
+@torch.no_grad()
+def evaluate(
+    actor: Actor, qf: Critic, env: gym.Env, args: Args, device: torch.device, stop: "StopSignals | None" = None
+) -> dict[str, float]:
+    """Deterministic episodes (no exploration noise), every network in E mode; then the normalized Q bias over
+    their (s, a), with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end."""
+    set_mode(actor, "E")
+    episode_returns, all_obs, all_actions, all_g = [], [], [], []
+    for _ in range(args.eval_episodes):
+        obs, _ = env.reset()
+        rewards, done = [], False
+        while not done:
+            action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            all_obs.append(obs.ravel())
+            all_actions.append(action)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            rewards.append(float(reward))
+            done = terminated or truncated
+        episode_returns.append(sum(rewards))
+        all_g.append(discounted_returns(rewards, args.gamma))
+        if stop is not None and stop.received:
+            break
+    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
+    if args.critic_modes[0] == "E" or qf.critic_i_batch is not None:  # in T, Critic-I must have run once
+        obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
+        actions = torch.as_tensor(np.asarray(all_actions), dtype=torch.float32, device=device)
+        metrics |= q_bias(qf.critic_i_q(obs, actions, args.critic_modes[0]).cpu().numpy(), np.concatenate(all_g))
+    return metrics
+
+
+LQR_GRID = 41  # points per axis of the (s, a) grid over [-1, 1]^2 (initial states x the action range)
+
+
+@torch.no_grad()
+def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: torch.device, run_dir: str, step: int) -> dict[str, float]:
+    """Maze-v0: the training episodes' coverage. LQR-v0: the critic against Q* = lqr_q_star on the grid,
+    as ||Q - Q*||_2 / ||Q*||_2 with Q in Critic-I's mode, and the learned gain (least-squares slope of
+    the E-mode action over the grid's states) against -K, as |k - (-K)| / K; the landscapes of both
+    modes go to lqr_landscape_<step>.npz. No running statistic moves."""
+    if args.env_id == "Maze-v0":
+        return {"diagnostics/coverage": env.unwrapped.coverage()}
+    if args.env_id != "LQR-v0" or qf.critic_i_batch is None:  # nothing to draw before the first actor update
+        return {}
+    axis = np.linspace(-1.0, 1.0, LQR_GRID)
+    s, a = np.meshgrid(axis, axis, indexing="ij")  # [s index, a index]
+    q_star = lqr_q_star(s, a, args.gamma)
+    grid_s = torch.as_tensor(s.reshape(-1, 1), dtype=torch.float32, device=device)
+    grid_a = torch.as_tensor(a.reshape(-1, 1), dtype=torch.float32, device=device)
+    # The T landscape is the paper's appendix's (Fig. "vis_epoch"): the grid normalized with the batch statistics
+    # of the last real Critic-I pass (buffer states, Actor-I's actions, the buffer_x rows), the T-mode estimate
+    # that the policy's batch skews and that the actor climbs under Critic-I T; never the grid's own statistics.
+    # The E landscape uses the running statistics.
+    q_t = qf.critic_i_q(grid_s, grid_a, "T").reshape(s.shape).cpu().numpy()
+    q_e = qf.critic_i_q(grid_s, grid_a, "E").reshape(s.shape).cpu().numpy()
+    set_mode(actor, "E")
+    pi = actor(torch.as_tensor(axis[:, None], dtype=torch.float32, device=device))[:, 0].cpu().numpy()
+    gain, K = float(axis @ pi / (axis @ axis)), lqr_solution(args.gamma)["K"]
+    grids = {"s": s, "a": a, "q_train": q_t, "q_eval": q_e, "q_star": q_star, "policy_s": axis, "policy_a": pi, "optimal_a": -K * axis}
+    np.savez(os.path.join(run_dir, f"lqr_landscape_{step}.npz"), step=step, **grids)
+    q = q_t if args.critic_modes[0] == "T" else q_e
+    return {
+        "diagnostics/q_star_error": float(np.linalg.norm(q - q_star) / np.linalg.norm(q_star)),
+        "diagnostics/policy_gain_error": abs(gain + K) / K,
+    }
+
+
+def main(args: Args) -> dict:
+    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
+    show_warnings_once()
+    args, ckpt = resume_args(args)
+    check_args(args)
+    if args.cudagraphs and not args.compile:
+        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
+    # The online actor's running statistics move only in Actor-I's T pass: Actor-II runs the target actor (its T pass
+    # moves the target's statistics, which --target-norm-stats then averages, overwrites or keeps) and acting runs in E.
+    if args.actor_modes[0] == "E" and args.actor_norm in ("bn", "brn"):
+        print(
+            f"warning: with --actor-modes {args.actor_modes} no pass updates the online actor's running statistics (Actor-I "
+            "runs in E and Actor-II is the target actor), so acting and evaluation normalize with their initial values.",
+            file=sys.stderr,
+        )
+    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
+    run_name = os.path.basename(run_dir)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
+    if not ckpt:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+
+    env = make_env(args.env_id, args.seed)
+    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL evaluates only after training
+    # (cleanrl_utils/evals: make_env with seed 0, an unseeded reset). Kept: another seed would change every archived evaluation
+    eval_env = make_env(
+        args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
+    )
+
+    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
+    qf = Critic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
+    actor_target, qf_target = copy.deepcopy(actor), copy.deepcopy(qf)
+    actor_target.requires_grad_(False)
+    qf_target.requires_grad_(False)
+    q_optimizer = make_optimizer(qf.parameters(), args, args.learning_rate)
+    actor_optimizer = make_optimizer(actor.parameters(), args, args.learning_rate)
+    noise_std = actor.action_scale * args.exploration_noise
+    low, high = torch.as_tensor(env.action_space.low, device=device), torch.as_tensor(env.action_space.high, device=device)
+    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+
+    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
+    # --cudagraphs each whole step (optimizer included) recorded on its tenth call and replayed after that.
+    critic_step_passes, actor_step_passes = critic_passes, actor_passes
+    if args.compile:
+        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
+
+    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
+        return update_critic(data, actor_target, qf, qf_target, q_optimizer, args, critic_step_passes)
+
+    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
+        return update_actor(data, mix, actor, qf, actor_optimizer, args, actor_step_passes)
+
+    if args.cudagraphs:
+        from tensordict.nn import CudaGraphModule
+
+        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
+        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
+        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
+        critic_step, actor_step = CudaGraphModule(critic_step, warmup=warmup), CudaGraphModule(actor_step, warmup=warmup)
+
+    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
+    metrics: dict[str, torch.Tensor] = {}
+    objects = {"actor": actor, "actor_target": actor_target, "qf": qf, "qf_target": qf_target}
+    objects |= {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
+    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
+    objects |= {"maze": env.unwrapped} if args.env_id == "Maze-v0" else {}  # its visited grid, for the coverage
+    start_step, eval_due = 0, False
+    if ckpt:
+        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
+        start_step, summary, metrics = ckpt["step"], loop["summary"], loop["metrics"]
+        start_time, update_start, eval_time = restore_clock(loop["clock"])
+        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
+        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
+    else:
+        obs, _ = env.reset(seed=args.seed)
+    progress = Progress(args.total_timesteps, start_step)
+    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
+    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
+
+    def checkpoint() -> str:
+        loop = {"summary": summary, "metrics": metrics, "clock": clock_state(start_time, update_start, eval_time), "eval_due": eval_due}
+        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
+
+    def evaluation() -> bool:
+        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
+        and the resumed run evaluates again)."""
+        nonlocal eval_time
+        t = time.time()
+        result = evaluate(actor, qf, eval_env, args, device, stop)
+        if not stop.received:
+            result |= toy_diagnostics(env, actor, qf, args, device, run_dir, summary["steps"])
+        eval_time += (time.time() - t) if update_start else 0.0
+        if stop.received:
+            return False
+        for k, v in result.items():
+            writer.add_scalar(k, v, summary["steps"] - 1)
+        ret = result["eval/episodic_return"]
+        summary["final_eval_return"] = ret
+        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
+        progress.write(
+            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
+        )
+        return True
+
+    stop = StopSignals()
+    try:
+        if eval_due:
+            eval_due = not evaluation()
+        for global_step in range(start_step, args.total_timesteps):
+            # ALGO LOGIC: put action logic here (acting never updates running statistics)
+            if global_step < args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                set_mode(actor, "E")
+                with torch.no_grad():
+                    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
+                    action = torch.clamp(action + noise_std * torch.randn_like(action), low, high)
+                action = action.cpu().numpy()
+
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            if "episode" in info:
+                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
+                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
+                progress.last_return = float(info["episode"]["r"])
+            # a truncated step stores its real next observation and bootstraps through it
+            rb.add(obs, action, reward, next_obs, terminated)
+            obs = env.reset()[0] if terminated or truncated else next_obs
+
+            # ALGO LOGIC: training (from step learning_starts on; CleanRL's `>` starts one step later)
+            if global_step >= args.learning_starts:
+                if update_start is None:
+                    update_start = time.time()
+                data = rb.sample(args.batch_size)
+                metrics |= critic_step(data)  # update_critic
+                if global_step % args.policy_frequency == 0:
+                    mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    metrics |= actor_step(data, mix)  # update_actor
+                    update_target(actor, actor_target, args.tau, args.target_norm_stats)
+                    update_target(qf, qf_target, args.tau, args.target_norm_stats)
+                summary["updates"] += 1
+
+                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
+                    values = {k: v.item() for k, v in metrics.items()}
+                    for k, v in values.items():
+                        writer.add_scalar(k, v, global_step)
+                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
+                    if not all(math.isfinite(v) for v in values.values()):
+                        summary["steps"] = global_step + 1
+                        summary["status"] = "diverged"
+                        print(f"diverged at step {global_step + 1}: a loss or Q value is not finite", file=sys.stderr)
+                        break
+
+            summary["steps"] = global_step + 1
+            progress.step(summary["steps"])
+            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
+                eval_due = not evaluation()
+            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
+            stopping = stop.received  # read once: a signal arriving now is handled after the next step
+            if stopping or due:
+                path = checkpoint()
+            if stopping:
+                summary["status"] = "interrupted"
+                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
+                break
+        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
+            if args.checkpoint_freq or eval_due:
+                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
+            if summary["status"] == "running":
+                summary["status"] = "interrupted" if eval_due else "completed"
+    except KeyboardInterrupt:
+        summary["status"] = "interrupted"
+    finally:
+        stop.restore()
+        now = time.time()
+        summary["wall_time_s"] = now - start_time
+        update_time = now - update_start - eval_time if update_start else 0.0
+        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=2)
+        if args.save_model:
+            torch.save(
+                {
+                    "actor": actor.state_dict(),
+                    "qf": qf.state_dict(),
+                    "actor_target": actor_target.state_dict(),
+                    "qf_target": qf_target.state_dict(),
+                },
+                os.path.join(run_dir, "model.pt"),
+            )
+        env.close()
+        eval_env.close()
+        writer.close()
+    summary["run_dir"] = run_dir
+    return summary
+
+
 class ConfigError(ValueError):
     """A bad command-line value; its message is one sentence for the user."""
 
@@ -221,19 +698,8 @@ def check_args(args: Args) -> None:
         )
 
 
-def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
-    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
-
-
-def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
-    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
-    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
-    if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
-    env = gym.wrappers.RecordEpisodeStatistics(env)
-    env.action_space.seed(seed)
-    return env
+def package_versions() -> dict[str, str]:
+    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
 
 
 # ---- toy environments of the paper: LQR-v0 (appendix, toy example) and Maze-v0 (Sec. 4.2) ----
@@ -391,6 +857,9 @@ class MazeEnv(gym.Env):
 for _toy_id, _toy_env, _toy_steps in (("LQR-v0", LQREnv, 50), ("Maze-v0", MazeEnv, 200)):
     if _toy_id not in gym.registry:  # importing the script twice (tests) must not re-register
         gym.register(id=_toy_id, entry_point=_toy_env, max_episode_steps=_toy_steps)
+
+
+# ---- everything below is pasted verbatim in every script ----
 
 
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
@@ -995,470 +1464,6 @@ class Progress:
 
 
 # ---- end of pasted block: run setup and console ----
-
-
-class Actor(nn.Module):
-    """Deterministic policy mu(s), tanh-squashed to the action bounds."""
-
-    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
-        self.net = MLP(obs_dim, hidden, act_dim, norm)
-        high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
-        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
-        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs)[0]) * self.action_scale + self.action_bias
-
-
-class Critic(nn.Module):
-    """Q(s, a) -> [B]."""
-
-    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
-        self.net = MLP(in_dim, hidden, 1, norm)
-        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
-
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, actions], dim=1))[0, :, 0]
-
-    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """Q(s, a) as Critic-I computes it, moving no running statistic: in E with the running statistics, in T
-        with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
-        x = torch.cat([obs, actions], dim=1)
-        if letter == "T":
-            return self.net.with_batch_stats(x, self.critic_i_batch)[0, :, 0]
-        set_mode(self, "E")
-        return self.net(x)[0, :, 0]
-
-
-class Batch(NamedTuple):
-    obs: torch.Tensor
-    actions: torch.Tensor
-    rewards: torch.Tensor
-    next_obs: torch.Tensor
-    terminations: torch.Tensor
-
-
-class ReplayBuffer:
-    """A ring buffer of transitions on the training device; sampling never leaves the device."""
-
-    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.size, self.pos, self.full, self.device = size, 0, False, device
-        self.obs = torch.empty(size, obs_dim, device=device)
-        self.next_obs = torch.empty(size, obs_dim, device=device)
-        self.actions = torch.empty(size, act_dim, device=device)
-        self.rewards = torch.empty(size, device=device)
-        self.terminations = torch.empty(size, device=device)
-
-    def __len__(self) -> int:
-        return self.size if self.full else self.pos
-
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
-        i = self.pos
-        self.obs[i] = torch.as_tensor(obs.ravel())
-        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
-        self.actions[i] = torch.as_tensor(action.ravel())
-        self.rewards[i] = float(reward)
-        self.terminations[i] = float(terminated)
-        self.pos = (i + 1) % self.size
-        self.full = self.full or self.pos == 0
-
-    def state_dict(self) -> dict:
-        """The filled part only."""
-        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
-        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.pos, self.full = state["pos"], state["full"]
-        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
-            getattr(self, k)[: len(state[k])] = state[k]
-
-    def sample(self, n: int) -> Batch:
-        idx = torch.randint(len(self), (n,), device=self.device)
-        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
-
-
-def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
-    if args.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=lr, foreach=True)
-    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
-    return torch.optim.Adam(params, lr=lr, fused=True, capturable=args.cudagraphs and torch.cuda.is_available())
-
-
-def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
-    """TD3's target policy smoothing (Fujimoto et al., 2018, eq. 14): clipped Gaussian noise on the target action, kept
-    in the action bounds. DDPG has none: its Critic-III batch (s', mu'(s')) then lies on the graph of mu', and BN in T
-    normalizes it with that degenerate batch's statistics (docs/small-scale/README.md, LQR)."""
-    noise = (torch.randn_like(actions) * args.target_policy_noise).clamp(-args.target_noise_clip, args.target_noise_clip)
-    low, high = actor.action_bias - actor.action_scale, actor.action_bias + actor.action_scale
-    return torch.maximum(torch.minimum(actions + noise * actor.action_scale, high), low)
-
-
-def critic_passes(data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, args: Args) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
-    with torch.no_grad():
-        # Actor-II: the target actor's next action
-        set_mode(actor_target, args.actor_modes[1])
-        next_actions = actor_target(data.next_obs)
-        if args.target_policy_noise > 0:
-            next_actions = smoothed(next_actions, actor_target, args)
-        # Critic-III: y = r + gamma * (1 - done) * Q_target(s', mu'(s'))
-        set_mode(qf_target, args.critic_modes[2])
-        target = data.rewards + args.gamma * (1 - data.terminations) * qf_target(data.next_obs, next_actions)
-    # Critic-II: regress on the buffer's (s_t, a_t)
-    set_mode(qf, args.critic_modes[1])
-    q = qf(data.obs, data.actions)
-    qf_loss = (q - target).square().mean()
-    qf_loss.backward(inputs=list(qf.parameters()))
-    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
-
-
-def update_critic(
-    data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, q_optimizer: torch.optim.Optimizer, args: Args, passes=critic_passes
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, actor_target, qf, qf_target, args)
-    q_optimizer.step()
-    return metrics
-
-
-def actor_passes(data: Batch, mix: Batch | None, actor: Actor, qf: Critic, args: Args) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
-    # Actor-I: a'_t = mu(s_t)
-    set_mode(actor, args.actor_modes[0])
-    pi = actor(data.obs)
-    # Critic-I: Q(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
-    # batch statistics. Only the actor's parameters get gradients (backward(inputs=...)), so
-    # autograd skips the critic's weight gradients.
-    set_mode(qf, args.critic_modes[0])
-    obs, actions = data.obs, pi
-    if mix is not None:
-        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
-    actor_loss = -qf(obs, actions)[: len(pi)].mean()
-    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
-    actor_loss.backward(inputs=list(actor.parameters()))
-    return {
-        "losses/actor_loss": actor_loss.detach(),
-        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
-        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
-        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
-    }
-
-
-def update_actor(
-    data: Batch, mix: Batch | None, actor: Actor, qf: Critic, actor_optimizer: torch.optim.Optimizer, args: Args, passes=actor_passes
-) -> dict[str, torch.Tensor]:
-    """One actor step, the optimizer eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, actor, qf, args)
-    actor_optimizer.step()
-    return metrics
-
-
-@torch.no_grad()
-def evaluate(actor: Actor, qf: Critic, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None) -> dict[str, float]:
-    """Deterministic episodes (no exploration noise), every network in E mode; then the normalized Q bias over
-    their (s, a), with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end."""
-    set_mode(actor, "E")
-    episode_returns, all_obs, all_actions, all_g = [], [], [], []
-    for _ in range(args.eval_episodes):
-        obs, _ = env.reset()
-        rewards, done = [], False
-        while not done:
-            action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
-            all_obs.append(obs.ravel())
-            all_actions.append(action)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            rewards.append(float(reward))
-            done = terminated or truncated
-        episode_returns.append(sum(rewards))
-        all_g.append(discounted_returns(rewards, args.gamma))
-        if stop is not None and stop.received:
-            break
-    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
-    if args.critic_modes[0] == "E" or qf.critic_i_batch is not None:  # in T, Critic-I must have run once
-        obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
-        actions = torch.as_tensor(np.asarray(all_actions), dtype=torch.float32, device=device)
-        metrics |= q_bias(qf.critic_i_q(obs, actions, args.critic_modes[0]).cpu().numpy(), np.concatenate(all_g))
-    return metrics
-
-
-LQR_GRID = 41  # points per axis of the (s, a) grid over [-1, 1]^2 (initial states x the action range)
-
-
-@torch.no_grad()
-def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: torch.device, run_dir: str, step: int) -> dict[str, float]:
-    """Maze-v0: the training episodes' coverage. LQR-v0: the critic against Q* = lqr_q_star on the grid,
-    as ||Q - Q*||_2 / ||Q*||_2 with Q in Critic-I's mode, and the learned gain (least-squares slope of
-    the E-mode action over the grid's states) against -K, as |k - (-K)| / K; the landscapes of both
-    modes go to lqr_landscape_<step>.npz. No running statistic moves."""
-    if args.env_id == "Maze-v0":
-        return {"diagnostics/coverage": env.unwrapped.coverage()}
-    if args.env_id != "LQR-v0" or qf.critic_i_batch is None:  # nothing to draw before the first actor update
-        return {}
-    axis = np.linspace(-1.0, 1.0, LQR_GRID)
-    s, a = np.meshgrid(axis, axis, indexing="ij")  # [s index, a index]
-    q_star = lqr_q_star(s, a, args.gamma)
-    grid_s = torch.as_tensor(s.reshape(-1, 1), dtype=torch.float32, device=device)
-    grid_a = torch.as_tensor(a.reshape(-1, 1), dtype=torch.float32, device=device)
-    # The T landscape is the paper's appendix's (Fig. "vis_epoch"): the grid normalized with the batch statistics
-    # of the last real Critic-I pass (buffer states, Actor-I's actions, the buffer_x rows), the T-mode estimate
-    # that the policy's batch skews and that the actor climbs under Critic-I T; never the grid's own statistics.
-    # The E landscape uses the running statistics.
-    q_t = qf.critic_i_q(grid_s, grid_a, "T").reshape(s.shape).cpu().numpy()
-    q_e = qf.critic_i_q(grid_s, grid_a, "E").reshape(s.shape).cpu().numpy()
-    set_mode(actor, "E")
-    pi = actor(torch.as_tensor(axis[:, None], dtype=torch.float32, device=device))[:, 0].cpu().numpy()
-    gain, K = float(axis @ pi / (axis @ axis)), lqr_solution(args.gamma)["K"]
-    grids = {"s": s, "a": a, "q_train": q_t, "q_eval": q_e, "q_star": q_star, "policy_s": axis, "policy_a": pi, "optimal_a": -K * axis}
-    np.savez(os.path.join(run_dir, f"lqr_landscape_{step}.npz"), step=step, **grids)
-    q = q_t if args.critic_modes[0] == "T" else q_e
-    return {
-        "diagnostics/q_star_error": float(np.linalg.norm(q - q_star) / np.linalg.norm(q_star)),
-        "diagnostics/policy_gain_error": abs(gain + K) / K,
-    }
-
-
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
-    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
-    options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
-    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
-
-
-def norm_config(args: Args, kind: NormKind) -> NormConfig:
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
-
-
-def package_versions() -> dict[str, str]:
-    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
-
-
-def main(args: Args) -> dict:
-    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    show_warnings_once()
-    args, ckpt = resume_args(args)
-    check_args(args)
-    if args.cudagraphs and not args.compile:
-        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
-    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
-        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
-    # The online actor's running statistics move only in Actor-I's T pass: Actor-II runs the target actor (its T pass
-    # moves the target's statistics, which --target-norm-stats then averages, overwrites or keeps) and acting runs in E.
-    if args.actor_modes[0] == "E" and args.actor_norm in ("bn", "brn"):
-        print(
-            f"warning: with --actor-modes {args.actor_modes} no pass updates the online actor's running statistics (Actor-I "
-            "runs in E and Actor-II is the target actor), so acting and evaluation normalize with their initial values.",
-            file=sys.stderr,
-        )
-    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
-    run_name = os.path.basename(run_dir)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
-    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
-    if not ckpt:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
-
-    env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL evaluates only after training
-    # (cleanrl_utils/evals: make_env with seed 0, an unseeded reset). Kept: another seed would change every archived evaluation
-    eval_env = make_env(
-        args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
-    )
-
-    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
-    qf = Critic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    actor_target, qf_target = copy.deepcopy(actor), copy.deepcopy(qf)
-    actor_target.requires_grad_(False)
-    qf_target.requires_grad_(False)
-    q_optimizer = make_optimizer(qf.parameters(), args, args.learning_rate)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.learning_rate)
-    noise_std = actor.action_scale * args.exploration_noise
-    low, high = torch.as_tensor(env.action_space.low, device=device), torch.as_tensor(env.action_space.high, device=device)
-    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
-
-    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
-    # --cudagraphs each whole step (optimizer included) recorded on its tenth call and replayed after that.
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, actor_target, qf, qf_target, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(data, mix, actor, qf, actor_optimizer, args, actor_step_passes)
-
-    if args.cudagraphs:
-        from tensordict.nn import CudaGraphModule
-
-        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
-        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
-        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
-        critic_step, actor_step = CudaGraphModule(critic_step, warmup=warmup), CudaGraphModule(actor_step, warmup=warmup)
-
-    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
-    metrics: dict[str, torch.Tensor] = {}
-    objects = {"actor": actor, "actor_target": actor_target, "qf": qf, "qf_target": qf_target}
-    objects |= {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
-    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
-    objects |= {"maze": env.unwrapped} if args.env_id == "Maze-v0" else {}  # its visited grid, for the coverage
-    start_step, eval_due = 0, False
-    if ckpt:
-        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
-        start_step, summary, metrics = ckpt["step"], loop["summary"], loop["metrics"]
-        start_time, update_start, eval_time = restore_clock(loop["clock"])
-        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
-        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
-    else:
-        obs, _ = env.reset(seed=args.seed)
-    progress = Progress(args.total_timesteps, start_step)
-    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
-    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
-
-    def checkpoint() -> str:
-        loop = {"summary": summary, "metrics": metrics, "clock": clock_state(start_time, update_start, eval_time), "eval_due": eval_due}
-        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
-
-    def evaluation() -> bool:
-        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
-        and the resumed run evaluates again)."""
-        nonlocal eval_time
-        t = time.time()
-        result = evaluate(actor, qf, eval_env, args, device, stop)
-        if not stop.received:
-            result |= toy_diagnostics(env, actor, qf, args, device, run_dir, summary["steps"])
-        eval_time += (time.time() - t) if update_start else 0.0
-        if stop.received:
-            return False
-        for k, v in result.items():
-            writer.add_scalar(k, v, summary["steps"] - 1)
-        ret = result["eval/episodic_return"]
-        summary["final_eval_return"] = ret
-        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
-        progress.write(
-            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
-        )
-        return True
-
-    stop = StopSignals()
-    try:
-        if eval_due:
-            eval_due = not evaluation()
-        for global_step in range(start_step, args.total_timesteps):
-            # ALGO LOGIC: put action logic here (acting never updates running statistics)
-            if global_step < args.learning_starts:
-                action = env.action_space.sample()
-            else:
-                set_mode(actor, "E")
-                with torch.no_grad():
-                    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
-                    action = torch.clamp(action + noise_std * torch.randn_like(action), low, high)
-                action = action.cpu().numpy()
-
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            if "episode" in info:
-                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
-                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
-                progress.last_return = float(info["episode"]["r"])
-            # a truncated step stores its real next observation and bootstraps through it
-            rb.add(obs, action, reward, next_obs, terminated)
-            obs = env.reset()[0] if terminated or truncated else next_obs
-
-            # ALGO LOGIC: training (from step learning_starts on; CleanRL's `>` starts one step later)
-            if global_step >= args.learning_starts:
-                if update_start is None:
-                    update_start = time.time()
-                data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
-                if global_step % args.policy_frequency == 0:
-                    mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                    metrics |= actor_step(data, mix)  # update_actor
-                    update_target(actor, actor_target, args.tau, args.target_norm_stats)
-                    update_target(qf, qf_target, args.tau, args.target_norm_stats)
-                summary["updates"] += 1
-
-                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
-                    values = {k: v.item() for k, v in metrics.items()}
-                    for k, v in values.items():
-                        writer.add_scalar(k, v, global_step)
-                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
-                    if not all(math.isfinite(v) for v in values.values()):
-                        summary["steps"] = global_step + 1
-                        summary["status"] = "diverged"
-                        print(f"diverged at step {global_step + 1}: a loss or Q value is not finite", file=sys.stderr)
-                        break
-
-            summary["steps"] = global_step + 1
-            progress.step(summary["steps"])
-            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
-                eval_due = not evaluation()
-            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
-            stopping = stop.received  # read once: a signal arriving now is handled after the next step
-            if stopping or due:
-                path = checkpoint()
-            if stopping:
-                summary["status"] = "interrupted"
-                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
-                break
-        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
-            if args.checkpoint_freq or eval_due:
-                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
-            if summary["status"] == "running":
-                summary["status"] = "interrupted" if eval_due else "completed"
-    except KeyboardInterrupt:
-        summary["status"] = "interrupted"
-    finally:
-        stop.restore()
-        now = time.time()
-        summary["wall_time_s"] = now - start_time
-        update_time = now - update_start - eval_time if update_start else 0.0
-        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        if args.save_model:
-            torch.save(
-                {
-                    "actor": actor.state_dict(),
-                    "qf": qf.state_dict(),
-                    "actor_target": actor_target.state_dict(),
-                    "qf_target": qf_target.state_dict(),
-                },
-                os.path.join(run_dir, "model.pt"),
-            )
-        env.close()
-        eval_env.close()
-        writer.close()
-    summary["run_dir"] = run_dir
-    return summary
 
 
 if __name__ == "__main__":
