@@ -253,6 +253,18 @@ def norm_config(args: Args, kind: NormKind) -> "NormConfig":
     return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
 
 
+class Nets(NamedTuple):
+    actor: Actor
+    actor_target: Actor  # Actor-II's network
+    qf: Critic
+    qf_target: Critic  # Critic-III's network
+
+
+class Optimizers(NamedTuple):
+    actor: torch.optim.Optimizer
+    qf: torch.optim.Optimizer
+
+
 def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
     """TD3's target policy smoothing (Fujimoto et al., 2018, eq. 14): clipped Gaussian noise on the target action, kept
     in the action bounds. DDPG has none: its Critic-III batch (s', mu'(s')) then lies on the graph of mu', and BN in T
@@ -262,14 +274,15 @@ def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
     return torch.maximum(torch.minimum(actions + noise * actor.action_scale, high), low)
 
 
-def critic_passes(data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, args: Args) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+def critic_gradients(data: Batch, nets: Nets, args: Args) -> dict[str, torch.Tensor]:
+    """The critic update's passes (Actor-II, Critic-III, Critic-II), its loss and the loss's gradients."""
+    qf, qf_target = nets.qf, nets.qf_target
     with torch.no_grad():
         # Actor-II: the target actor's next action
-        set_mode(actor_target, args.actor_modes[1])
-        next_actions = actor_target(data.next_obs)
+        set_mode(nets.actor_target, args.actor_modes[1])
+        next_actions = nets.actor_target(data.next_obs)
         if args.target_policy_noise > 0:
-            next_actions = smoothed(next_actions, actor_target, args)
+            next_actions = smoothed(next_actions, nets.actor_target, args)
         # Critic-III: y = r + gamma * (1 - done) * Q_target(s', mu'(s'))
         set_mode(qf_target, args.critic_modes[2])
         target = data.rewards + args.gamma * (1 - data.terminations) * qf_target(data.next_obs, next_actions)
@@ -281,19 +294,9 @@ def critic_passes(data: Batch, actor_target: Actor, qf: Critic, qf_target: Criti
     return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
 
 
-def update_critic(
-    data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, q_optimizer: torch.optim.Optimizer, args: Args, passes=critic_passes
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, actor_target, qf, qf_target, args)
-    q_optimizer.step()
-    return metrics
-
-
-def actor_passes(data: Batch, mix: Batch | None, actor: Actor, qf: Critic, args: Args) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, args: Args) -> dict[str, torch.Tensor]:
+    """The actor update's passes (Actor-I, Critic-I), its loss and the loss's gradients."""
+    actor, qf = nets.actor, nets.qf
     # Actor-I: a'_t = mu(s_t)
     set_mode(actor, args.actor_modes[0])
     pi = actor(data.obs)
@@ -302,8 +305,8 @@ def actor_passes(data: Batch, mix: Batch | None, actor: Actor, qf: Critic, args:
     # autograd skips the critic's weight gradients.
     set_mode(qf, args.critic_modes[0])
     obs, actions = data.obs, pi
-    if mix is not None:
-        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
+    if buffer_x is not None:
+        obs, actions = torch.cat([obs, buffer_x.obs]), torch.cat([pi, buffer_x.actions])
     actor_loss = -qf(obs, actions)[: len(pi)].mean()
     qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
     actor_loss.backward(inputs=list(actor.parameters()))
@@ -315,24 +318,45 @@ def actor_passes(data: Batch, mix: Batch | None, actor: Actor, qf: Critic, args:
     }
 
 
-def update_actor(
-    data: Batch, mix: Batch | None, actor: Actor, qf: Critic, actor_optimizer: torch.optim.Optimizer, args: Args, passes=actor_passes
-) -> dict[str, torch.Tensor]:
-    """One actor step, the optimizer eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, actor, qf, args)
-    actor_optimizer.step()
-    return metrics
+def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = "inductor"):
+    """The two update steps main calls, update_critic(data) and update_actor(data, buffer_x): each zeroes the
+    gradients, computes them and steps its optimizer. The one place where --compile and --cudagraphs act: under
+    --compile each step's gradients function is one torch.compile graph, and the optimizers step eagerly around it
+    (dynamo cannot trace them without a graph break); under --cudagraphs each whole step is a CUDA graph, recorded on
+    its tenth call and replayed after that. backend: torch.compile's (the tests compile with lighter ones)."""
+    critic_grads, actor_grads = critic_gradients, actor_gradients
+    if args.compile:
+        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+
+    def update_critic(data: Batch) -> dict[str, torch.Tensor]:
+        optimizers.qf.zero_grad(set_to_none=True)
+        metrics = critic_grads(data, nets, args)
+        optimizers.qf.step()
+        return metrics
+
+    def update_actor(data: Batch, buffer_x: Batch | None) -> dict[str, torch.Tensor]:
+        optimizers.actor.zero_grad(set_to_none=True)
+        metrics = actor_grads(data, buffer_x, nets, args)
+        optimizers.actor.step()
+        return metrics
+
+    if args.cudagraphs:
+        from tensordict.nn import CudaGraphModule
+
+        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
+        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
+        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
+        update_critic, update_actor = CudaGraphModule(update_critic, warmup=warmup), CudaGraphModule(update_actor, warmup=warmup)
+    return update_critic, update_actor
 
 
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
+def compile_gradients(gradients, backend: str = "inductor"):
+    """A gradients function under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each
+    backward traced into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an
+    integer input rather than a constant to recompile on."""
     # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
     options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    compiled = torch.compile(gradients, fullgraph=True, backend=backend, options=options)
     return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
 
 
@@ -414,37 +438,17 @@ def main(args: Args) -> dict:
 
     actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
     qf = Critic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    actor_target, qf_target = copy.deepcopy(actor), copy.deepcopy(qf)
-    actor_target.requires_grad_(False)
-    qf_target.requires_grad_(False)
-    q_optimizer = make_optimizer(qf.parameters(), args, args.learning_rate)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.learning_rate)
+    nets = Nets(actor, copy.deepcopy(actor).requires_grad_(False), qf, copy.deepcopy(qf).requires_grad_(False))
+    optimizers = Optimizers(
+        actor=make_optimizer(actor.parameters(), args, args.learning_rate), qf=make_optimizer(qf.parameters(), args, args.learning_rate)
+    )
     noise_std = actor.action_scale * args.exploration_noise
     low, high = torch.as_tensor(env.action_space.low, device=device), torch.as_tensor(env.action_space.high, device=device)
     rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+    update_critic, update_actor = update_steps(nets, optimizers, args)  # eager, --compile or --cudagraphs
 
-    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
-    # --cudagraphs each whole step (optimizer included) recorded on its tenth call and replayed after that.
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, actor_target, qf, qf_target, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(data, mix, actor, qf, actor_optimizer, args, actor_step_passes)
-
-    if args.cudagraphs:
-        from tensordict.nn import CudaGraphModule
-
-        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
-        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
-        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
-        critic_step, actor_step = CudaGraphModule(critic_step, warmup=warmup), CudaGraphModule(actor_step, warmup=warmup)
-
-    saved = {"actor": actor, "actor_target": actor_target, "qf": qf, "qf_target": qf_target}  # what a checkpoint holds
-    saved |= {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "buffer": rb}
+    saved = {"actor": actor, "actor_target": nets.actor_target, "qf": qf, "qf_target": nets.qf_target}  # what a checkpoint holds
+    saved |= {"q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor, "buffer": rb}
     saved |= {"maze": env.unwrapped} if args.env_id == "Maze-v0" else {}  # its visited grid, for the coverage
     run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
     obs, _ = env.reset(seed=None if run.resumed else args.seed)  # a resumed env's RNG goes on as saved; its episode restarts
@@ -480,12 +484,12 @@ def main(args: Args) -> dict:
             # ALGO LOGIC: training (from step learning_starts on; CleanRL's `>` starts one step later)
             if global_step >= args.learning_starts:
                 data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
+                metrics |= update_critic(data)
                 if global_step % args.policy_frequency == 0:
-                    mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                    metrics |= actor_step(data, mix)  # update_actor
-                    update_target(actor, actor_target, args.tau, args.target_norm_stats)
-                    update_target(qf, qf_target, args.tau, args.target_norm_stats)
+                    buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    metrics |= update_actor(data, buffer_x)
+                    update_target(actor, nets.actor_target, args.tau, args.target_norm_stats)
+                    update_target(qf, nets.qf_target, args.tau, args.target_norm_stats)
                 run.summary["updates"] += 1
                 if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
                     run.log_metrics(global_step, metrics)
@@ -494,8 +498,7 @@ def main(args: Args) -> dict:
                 run.log_evaluation(evaluation())
 
     if args.save_model:
-        model = {"actor": actor, "qf": qf, "actor_target": actor_target, "qf_target": qf_target}
-        torch.save({k: net.state_dict() for k, net in model.items()}, os.path.join(run.dir, "model.pt"))
+        torch.save({k: net.state_dict() for k, net in nets._asdict().items()}, os.path.join(run.dir, "model.pt"))
     env.close()
     eval_env.close()
     return run.summary

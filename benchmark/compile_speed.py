@@ -4,7 +4,7 @@
     python benchmark/compile_speed.py --scripts sac --rounds 10 --threads 2
 
 Each script's update steps are built as its main builds them (benchmark/gpu_speed.py's make_update: the script's
-networks, optimizers and update functions, its compile_passes (SAC: update_steps) with inductor for --compile) at Hopper-v4's
+networks, optimizers and update functions, its compile_passes (SAC, DDPG: update_steps) with inductor for --compile) at Hopper-v4's
 observation and action sizes and the script's default widths and batch size (CrossQ: critic width 2048, and
 BatchRenorm past its warm-up, as for most of a run), on random batches. One update is one environment step's worth: the critic step, the actor steps due, the target update.
 The first --warmup updates of the compiled loop compile; their time less that of as many warm updates is the

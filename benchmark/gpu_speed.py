@@ -8,7 +8,7 @@ Each script's update steps are built as its main builds them: its networks at th
 MLP scripts at Humanoid-v4's observation and action sizes, DrQ-v2 at 84x84 frame stacks and 6 actions, SD-SAC at
 Pong's), its optimizers, its update functions, and for the variants the script's own compile_passes (--compile)
 and tensordict's CudaGraphModule around each whole update step (--cudagraphs, the MLP scripts only: DrQ-v2 and
-SD-SAC have no such flag; sac_mabn.py's update_steps makes both choices itself); CrossQ's BatchRenorm past its warm-up (--brn-warmup-steps 0), as for most of a run.
+SD-SAC have no such flag; the update_steps of sac_mabn.py and ddpg_mabn.py make both choices themselves); CrossQ's BatchRenorm past its warm-up (--brn-warmup-steps 0), as for most of a run.
 One "update" is what the training loop does for one environment step after
 learning-starts: the critic step, the actor steps that are due, the target update (DrQ-v2: one `update`; SD-SAC:
 one critic and one actor step). The batches are random tensors already on the device, so replay sampling is left
@@ -82,16 +82,11 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
             )
         q_lr, policy_lr = (args.learning_rate, args.learning_rate) if name == "ddpg" else (args.q_lr, args.policy_lr)
         q_opt, actor_opt = m.make_optimizer(qf.parameters(), args, q_lr), m.make_optimizer(actor.parameters(), args, policy_lr)
-        critic_passes, actor_passes = (None, None) if name == "sac" else (wrap(m.critic_passes), wrap(m.actor_passes))
-        if name == "ddpg":
+        critic_passes, actor_passes = (None, None) if name in ("sac", "ddpg") else (wrap(m.critic_passes), wrap(m.actor_passes))
+        if name == "ddpg":  # its update_steps makes the eager / --compile / --cudagraphs choice itself
             actor_target, qf_target = m.copy.deepcopy(actor).requires_grad_(False), m.copy.deepcopy(qf).requires_grad_(False)
-
-            def critic_step(data):
-                return m.update_critic(data, actor_target, qf, qf_target, q_opt, args, critic_passes)
-
-            def actor_step(data, mix):
-                return m.update_actor(data, mix, actor, qf, actor_opt, args, actor_passes)
-
+            nets = m.Nets(actor, actor_target, qf, qf_target)
+            critic_step, actor_step = m.update_steps(nets, m.Optimizers(actor_opt, q_opt), args, backend)
         else:
             qf_target = m.copy.deepcopy(qf).requires_grad_(False) if name == "sac" else None
             log_alpha = torch.zeros((), device=device, requires_grad=True)
@@ -108,7 +103,7 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
         if name == "sac":  # its update_steps makes the eager / --compile / --cudagraphs choice itself
             nets, optimizers = m.Nets(actor, qf, qf_target), m.Optimizers(actor_opt, q_opt, alpha_opt)
             critic_step, actor_step = m.update_steps(nets, optimizers, m.Temperature(log_alpha, alpha, target_entropy), args, backend)
-        elif graphed:
+        elif graphed and name == "crossq":
             from tensordict.nn import CudaGraphModule
 
             warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
@@ -118,7 +113,7 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
         def update(step, data):
             metrics = critic_step(data)
             if step % delay == 0:
-                for _ in range(1 if name == "crossq" else delay):
+                for _ in range(delay if name == "sac" else 1):  # SAC updates its actor delay times, DDPG and CrossQ once
                     metrics |= actor_step(data, None)
             if name == "ddpg" and step % delay == 0:
                 m.update_target(actor, actor_target, args.tau, args.target_norm_stats)

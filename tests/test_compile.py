@@ -94,6 +94,13 @@ def agent(name: str, actor_modes: str, critic_modes: str, **flags):
     return a
 
 
+def ddpg_steps(a, compiled: bool, backend: str = "inductor") -> tuple:
+    """ddpg_mabn.py's update_critic(data) and update_actor(data, buffer_x), eager or compiled, as its main builds them."""
+    m = a.m
+    nets, optimizers = m.Nets(a.actor, a.actor_target, a.qf, a.qf_target), m.Optimizers(a.actor_opt, a.q_opt)
+    return m.update_steps(nets, optimizers, dataclasses.replace(a.args, compile=compiled), backend)
+
+
 def sac_steps(a, compiled: bool, backend: str = "inductor") -> tuple:
     """sac_mabn.py's update_critic(data) and update_actor(data, buffer_x), eager or compiled, as its main builds them."""
     m = a.m
@@ -110,16 +117,17 @@ def warmup_steps(a) -> int:
 
 def train(name: str, a, passes: tuple, steps: range, g: torch.Generator, after_warmup=None) -> list[dict]:
     """The training loop's update schedule: acting (actor in E), the critic step, the actor steps, the target update,
-    and after the warm-up an evaluation (every network in E). passes: the steps' passes (for sac_mabn.py its steps,
-    update_critic and update_actor)."""
+    and after the warm-up an evaluation (every network in E). passes: the steps' passes (for sac_mabn.py and
+    ddpg_mabn.py their steps, update_critic and update_actor)."""
     m, args, out = a.m, a.args, []
     for step in steps:
         m.set_mode(a.actor, "E")
         data = batch(m, g)
         if name == "ddpg":
-            metrics = m.update_critic(data, a.actor_target, a.qf, a.qf_target, a.q_opt, args, passes[0])
+            update_critic, update_actor = passes
+            metrics = update_critic(data)
             if step % args.policy_frequency == 0:
-                metrics |= m.update_actor(data, None, a.actor, a.qf, a.actor_opt, args, passes[1])
+                metrics |= update_actor(data, None)
                 m.update_target(a.actor, a.actor_target, args.tau, args.target_norm_stats)
                 m.update_target(a.qf, a.qf_target, args.tau, args.target_norm_stats)
         elif name == "sac":
@@ -160,6 +168,8 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
     counters.clear()
     if name == "sac":
         passes, eager_passes = sac_steps(compiled, True, backend), sac_steps(eager, False)
+    elif name == "ddpg":
+        passes, eager_passes = ddpg_steps(compiled, True, backend), ddpg_steps(eager, False)
     else:
         passes = (m.compile_passes(m.critic_passes, backend=backend), m.compile_passes(m.actor_passes, backend=backend))
         eager_passes = (m.critic_passes, m.actor_passes)
@@ -170,6 +180,8 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
     got = train(name, compiled, passes, range(STEPS), torch.Generator().manual_seed(2), lambda: warm.update(counters["stats"]))
 
     assert not counters["graph_break"], dict(counters["graph_break"])
+    # bug caught: update_steps ignoring --compile (the eager steps run and nothing compiled is checked)
+    assert warm["unique_graphs"] >= 2, "a graph per update step"
     assert counters["stats"]["unique_graphs"] == warm["unique_graphs"], "a recompile after the first updates"
     for e, c in zip(expected, got, strict=True):
         torch.testing.assert_close(c, e)

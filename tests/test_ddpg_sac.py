@@ -53,19 +53,20 @@ def one_update(name: str, args, nets, data, mix=None) -> dict:
     m = MODULES[name]
     q_opt = m.make_optimizer(nets["qf"].parameters(), args, 1e-3)
     a_opt = m.make_optimizer(nets["actor"].parameters(), args, 1e-3)
-    if name == "ddpg":
-        m.update_critic(data, nets["actor_target"], nets["qf"], nets["qf_target"], q_opt, args)
-        before = snapshot(nets["qf"], buffers=False)
-        metrics = m.update_actor(data, mix, nets["actor"], nets["qf"], a_opt, args)
-    else:
-        update_critic, update_actor = sac_steps(args, nets, q_opt, a_opt)
-        update_critic(data)
-        before = snapshot(nets["qf"], buffers=False)
-        metrics = update_actor(data, mix)
+    update_critic, update_actor = (ddpg_steps if name == "ddpg" else sac_steps)(args, nets, q_opt, a_opt)
+    update_critic(data)
+    before = snapshot(nets["qf"], buffers=False)
+    metrics = update_actor(data, mix)
     after = snapshot(nets["qf"], buffers=False)
     for k in before:  # (a Critic-I T pass moves the critic's running stats: that is checked elsewhere)
         assert torch.equal(before[k], after[k]), f"the actor step changed critic parameter or gradient {k}"
     return metrics
+
+
+def ddpg_steps(args, nets, q_opt, a_opt):
+    """ddpg_mabn.py's update_critic(data) and update_actor(data, buffer_x), as its main builds them."""
+    ddpg_nets = ddpg.Nets(nets["actor"], nets["actor_target"], nets["qf"], nets["qf_target"])
+    return ddpg.update_steps(ddpg_nets, ddpg.Optimizers(a_opt, q_opt), args)
 
 
 def sac_steps(args, nets, q_opt, a_opt):

@@ -85,6 +85,11 @@ def batch(seed=0, n=B):
     )
 
 
+def update_steps(args, actor, qf, actor_target=None, qf_target=None, actor_optimizer=None, q_optimizer=None):
+    """The script's update_critic(data) and update_actor(data, buffer_x) on these networks and optimizers, as main builds them."""
+    return ddpg.update_steps(ddpg.Nets(actor, actor_target, qf, qf_target), ddpg.Optimizers(actor_optimizer, q_optimizer), args)
+
+
 @pytest.mark.parametrize(
     "actor_modes, critic_modes, perturb",
     [("TT", "ETT", "both"), ("EE", "EEE", "both"), ("TE", "TET", "both"), ("TT", "ETT", "actor_target"), ("TT", "ETT", "qf_target")],
@@ -105,7 +110,8 @@ def test_critic_target_and_loss(actor_modes, critic_modes, perturb):
     grads = torch.autograd.grad(loss, list(qf.parameters()))
     before = [p.detach().clone() for p in qf.parameters()]
     args.optimizer = "sgd"
-    metrics = ddpg.update_critic(data, actor_target, qf, qf_target, ddpg.make_optimizer(qf.parameters(), args, 0.1), args)
+    update_critic, _ = update_steps(args, actor, qf, actor_target, qf_target, q_optimizer=ddpg.make_optimizer(qf.parameters(), args, 0.1))
+    metrics = update_critic(data)
     torch.testing.assert_close(metrics["losses/qf_loss"], loss.detach())
     torch.testing.assert_close(metrics["losses/qf_values"], q2.detach().mean())
     for p, old, g in zip(qf.parameters(), before, grads, strict=True):  # the loss that was backpropagated
@@ -127,7 +133,8 @@ def test_target_policy_smoothing_noises_critic_iii_action_only():
     assert (noise.abs() == 0.6).any() and (noisy.abs() == 2.0).any()  # the batch exercises both clips
     loss = (q(qf, data.obs, data.actions, "T") - y).square().mean()
     torch.manual_seed(5)
-    metrics = ddpg.update_critic(data, actor_target, qf, qf_target, ddpg.make_optimizer(qf.parameters(), args, 0.0), args)
+    update_critic, _ = update_steps(args, actor, qf, actor_target, qf_target, q_optimizer=ddpg.make_optimizer(qf.parameters(), args, 0.0))
+    metrics = update_critic(data)
     torch.testing.assert_close(metrics["losses/qf_loss"], loss.detach())
 
 
@@ -144,7 +151,8 @@ def test_actor_loss_critic_i_batch_and_action_diagnostics(critic_modes, mix_rows
     grads = torch.autograd.grad(loss, list(actor.parameters()))
     before = [p.detach().clone() for p in actor.parameters()]
     args.optimizer = "sgd"
-    metrics = ddpg.update_actor(data, mix, actor, qf, ddpg.make_optimizer(actor.parameters(), args, 0.1), args)
+    _, update_actor = update_steps(args, actor, qf, actor_optimizer=ddpg.make_optimizer(actor.parameters(), args, 0.1))
+    metrics = update_actor(data, mix)
     torch.testing.assert_close(metrics["losses/actor_loss"], loss.detach())
     for p, old, g in zip(actor.parameters(), before, grads, strict=True):
         torch.testing.assert_close(p.detach(), old - 0.1 * g)
@@ -205,34 +213,35 @@ def test_lqr_t_landscape_uses_the_last_critic_i_batch(tmp_path):
     np.testing.assert_allclose(z["q_eval"], want_e, rtol=1e-4, atol=1e-5)
 
 
-# ---- the training loop, watched by spies on its update functions ----
+# ---- the training loop, watched by spies on its update steps ----
 @pytest.fixture(scope="module")
 def spied_run(tmp_path_factory):
-    """One tiny Pendulum run (updates from step 20, actor every 2nd step) recording every update call: which objects
-    it got, and the state of all four networks at its entry and exit."""
-    calls = []
-    real = {name: getattr(ddpg, name) for name in ("update_critic", "update_actor", "update_target")}
-    watched = {}
+    """One tiny Pendulum run (updates from step 20, actor every 2nd step) recording every call of update_critic,
+    update_actor (the steps update_steps builds) and update_target: its arguments, and the state of all four networks
+    at its entry and exit. Also the Nets main built."""
+    calls, watched = [], {}
+    real_update_steps, real_update_target = ddpg.update_steps, ddpg.update_target
 
     def state():
         return {name: {k: v.detach().clone() for k, v in net.state_dict().items()} for name, net in watched.items()}
 
-    def spy(name):
-        def wrapper(*a, **kw):
-            if name == "update_critic":
-                watched.update(actor_target=a[1], qf=a[2], qf_target=a[3])
-            if name == "update_actor":
-                watched.update(actor=a[2])
+    def spy(name, step):
+        def wrapper(*a):
             entry = state()
-            out = real[name](*a, **kw)
+            out = step(*a)
             calls.append({"name": name, "args": a, "entry": entry, "exit": state()})
             return out
 
         return wrapper
 
+    def update_steps(nets, optimizers, args):
+        watched.update(nets._asdict())
+        update_critic, update_actor = real_update_steps(nets, optimizers, args)
+        return spy("update_critic", update_critic), spy("update_actor", update_actor)
+
     mp = pytest.MonkeyPatch()
-    for name in real:
-        mp.setattr(ddpg, name, spy(name))
+    mp.setattr(ddpg, "update_steps", update_steps)
+    mp.setattr(ddpg, "update_target", spy("update_target", real_update_target))
     mp.chdir(tmp_path_factory.mktemp("spied"))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -242,27 +251,23 @@ def spied_run(tmp_path_factory):
     summary["run_dir"] = os.path.abspath(summary["run_dir"])
     mp.undo()
     torch.set_num_threads(threads)
-    return calls, summary
+    return calls, summary, ddpg.Nets(**watched)
 
 
-def test_loop_passes_target_actor_and_target_critic_to_the_critic_update(spied_run):
-    # bugs caught: main calling update_critic with the online actor (actor for actor_target) or with the online
-    # critic as the target; update_target pairing an online network with the wrong target
-    calls, _ = spied_run
-    critic_calls = [c for c in calls if c["name"] == "update_critic"]
-    actor_calls = [c for c in calls if c["name"] == "update_actor"]
+def test_loop_gives_the_update_steps_the_target_actor_and_target_critic(spied_run):
+    # bugs caught: main building Nets with the online actor as the target actor (Actor-II would run the online
+    # actor) or the online critic as the target critic (Critic-III on qf); update_target pairing an online network
+    # with the wrong target
+    calls, _, nets = spied_run
+    assert nets.actor_target is not nets.actor and nets.qf_target is not nets.qf
     targets = {id(c["args"][0]): id(c["args"][1]) for c in calls if c["name"] == "update_target"}
-    actor, qf = actor_calls[0]["args"][2], actor_calls[0]["args"][3]
-    for c in critic_calls:
-        actor_target, online_qf, qf_target = c["args"][1:4]
-        assert actor_target is not actor and qf_target is not qf and online_qf is qf
-        assert targets == {id(actor): id(actor_target), id(qf): id(qf_target)}
+    assert targets == {id(nets.actor): id(nets.actor_target), id(nets.qf): id(nets.qf_target)}
 
 
 def test_loop_moves_both_targets_by_tau_after_each_actor_update(spied_run):
     # bugs caught: the target update run before the actor update, tau swapped for 1 - tau, the target actor (or the
     # target critic) left out, targets moved at every step instead of with the delayed actor update
-    calls, _ = spied_run
+    calls, _, _ = spied_run
     names = [c["name"] for c in calls]
     steps = range(20, 40)
     expected = []
@@ -285,7 +290,7 @@ def test_loop_moves_both_targets_by_tau_after_each_actor_update(spied_run):
 def test_acting_in_the_loop_leaves_running_statistics_alone(spied_run):
     # bug caught: the acting step not switching the actor to E (set_mode(actor, "E") removed): acting would run the
     # actor in Actor-I's T mode and move (or, with a batch of one, break) its running statistics
-    calls, summary = spied_run
+    calls, summary, _ = spied_run
     assert summary["status"] == "completed"
     for prev, c in zip(calls, calls[1:], strict=False):
         if c["name"] == "update_critic":  # between the two: acting, the env step and storing
@@ -297,7 +302,7 @@ def test_acting_in_the_loop_leaves_running_statistics_alone(spied_run):
 
 def test_tt_moves_the_online_actor_statistics_and_et_warns_that_nothing_does(spied_run, tmp_path, monkeypatch, capsys):
     # bug caught: no warning for --actor-modes ET/EE (item 13), whose online actor acts on its initial statistics
-    _, summary = spied_run
+    _, summary, _ = spied_run
     trained = torch.load(os.path.join(summary["run_dir"], "model.pt"), weights_only=False)
     assert not torch.equal(trained["actor"]["net.net.1.running_mean"], torch.zeros(8))  # TT: Actor-I moves them
     monkeypatch.chdir(tmp_path)
@@ -334,7 +339,7 @@ def noisy_run(tmp_path_factory):
     """A tiny run on the shifted Pendulum with a wide exploration noise (std 2 on a range of 4: many noisy actions
     fall outside the bounds) and a learning rate apart from the default. Records each acting pass of the actor (its
     output and torch's RNG state right after it, from which the script draws the noise), every stored action, and
-    the optimizers the update functions get."""
+    each network with the optimizer main gave update_steps for it."""
     if "DdpgTermsShiftedPendulum-v0" not in gym.registry:
         gym.register("DdpgTermsShiftedPendulum-v0", entry_point=make_shifted_pendulum, max_episode_steps=40)
     acted, stored, optimizers = [], [], {}
@@ -351,21 +356,15 @@ def noisy_run(tmp_path_factory):
             stored.append(np.array(action))
             super().add(obs, action, reward, next_obs, terminated)
 
-    real_critic, real_actor = ddpg.update_critic, ddpg.update_actor
+    real_update_steps = ddpg.update_steps
 
-    def update_critic(data, actor_target, qf, qf_target, q_optimizer, *a):
-        optimizers["qf"] = (qf, q_optimizer)
-        return real_critic(data, actor_target, qf, qf_target, q_optimizer, *a)
-
-    def update_actor(data, mix, actor, qf, actor_optimizer, *a):
-        optimizers["actor"] = (actor, actor_optimizer)
-        return real_actor(data, mix, actor, qf, actor_optimizer, *a)
+    def update_steps(nets, steps_optimizers, args):
+        optimizers.update({name: (getattr(nets, name), getattr(steps_optimizers, name)) for name in ("qf", "actor")})
+        return real_update_steps(nets, steps_optimizers, args)
 
     mp = pytest.MonkeyPatch()
-    for name, value in (("Actor", RecordingActor), ("ReplayBuffer", RecordingBuffer)):
+    for name, value in (("Actor", RecordingActor), ("ReplayBuffer", RecordingBuffer), ("update_steps", update_steps)):
         mp.setattr(ddpg, name, value)
-    mp.setattr(ddpg, "update_critic", update_critic)
-    mp.setattr(ddpg, "update_actor", update_actor)
     mp.chdir(tmp_path_factory.mktemp("noisy"))
     threads = torch.get_num_threads()  # a module fixture runs before conftest's one-thread fixture
     torch.set_num_threads(1)
