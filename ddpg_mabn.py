@@ -47,11 +47,9 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """run each update step's passes, losses and gradients as one torch.compile graph (the optimizer steps stay
-    eager); the first updates compile (a minute or more on a CPU), later ones never recompile"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait for it)"""
     cudagraphs: bool = False
-    """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it
-    (tensordict's CudaGraphModule, as in LeanRL); under brn, recording waits until --brn-warmup-steps have passed"""
+    """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it"""
     track: bool = False
     """log to Weights and Biases as well (needs `pip install wandb`)"""
     wandb_project_name: str = "ma-bn"
@@ -110,8 +108,7 @@ class Args:
     bn_eps: float | None = None
     """norm epsilon; default 1e-5 for bn, 1e-3 for brn"""
     brn_warmup_steps: int = 100_000
-    """training forwards of each BatchRenorm layer that behave as plain BN (crossq_mabn.py counts updates instead, as
-    CrossQ's code)"""
+    """training forwards of each BatchRenorm layer that behave as plain BN"""
     brn_rmax: float = 3.0
     """BatchRenorm's clip of r"""
     brn_dmax: float = 5.0
@@ -128,19 +125,376 @@ class Args:
     eval_episodes: int = 10
     """episodes per evaluation"""
     log_freq: int = 100
-    """steps between logged losses; also how often divergence is checked (the only host sync)"""
+    """steps between logged losses, which is also when divergence is checked"""
     checkpoint_freq: int = 100_000
-    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept; also one at the end); 0 = off.
-    SIGTERM (e.g. SLURM preemption) or SIGINT (Ctrl-C) at any time finishes the current step, writes a checkpoint,
-    sets summary.json's status to interrupted and exits with status 130"""
+    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept, and one at the end);
+    0 = off. SIGTERM or Ctrl-C finishes the step, writes a checkpoint and exits with status 130"""
     checkpoint_buffer: bool = True
-    """save the replay buffer's filled part in checkpoints; without it they are small, but a resumed run refills the
-    buffer (--learning-starts more steps of random actions) before it updates again"""
+    """save the replay buffer's filled part in checkpoints (without it, a resumed run refills the buffer first)"""
     resume: str | None = None
-    """continue a run, in its run directory, from a checkpoint file or a run directory's newest checkpoint: networks,
-    optimizers, buffer, RNGs, counters and logs go on as saved, but the environment restarts from a reset (an env's
-    internal state cannot in general be saved). Flags left at their defaults take the run's values; changing one that
-    shapes the run (env, sizes, norms, modes, ...) is refused"""
+    """continue a run in its run directory, from a checkpoint file or the directory's newest one (the environment
+    restarts from a reset); flags left out take the run's values, and a changed flag that shapes the run is refused"""
+
+
+def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
+    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
+    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+
+
+def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
+    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
+    if video_dir:
+        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
+    env = gym.wrappers.RecordEpisodeStatistics(env)
+    env.action_space.seed(seed)
+    return env
+
+
+class Actor(nn.Module):
+    """Deterministic policy mu(s), tanh-squashed to the action bounds."""
+
+    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
+        self.net = MLP(obs_dim, hidden, act_dim, norm)
+        high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
+        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
+        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs)[0]) * self.action_scale + self.action_bias
+
+
+class Critic(nn.Module):
+    """Q(s, a) -> [B]."""
+
+    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
+        self.net = MLP(in_dim, hidden, 1, norm)
+        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, actions], dim=1))[0, :, 0]
+
+    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
+        """Q(s, a) as Critic-I computes it, moving no running statistic: in E with the running statistics, in T
+        with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        x = torch.cat([obs, actions], dim=1)
+        if letter == "T":
+            return self.net.with_batch_stats(x, self.critic_i_batch)[0, :, 0]
+        set_mode(self, "E")
+        return self.net(x)[0, :, 0]
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    terminations: torch.Tensor
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions on the training device; sampling never leaves the device."""
+
+    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.size, self.pos, self.full, self.device = size, 0, False, device
+        self.obs = torch.empty(size, obs_dim, device=device)
+        self.next_obs = torch.empty(size, obs_dim, device=device)
+        self.actions = torch.empty(size, act_dim, device=device)
+        self.rewards = torch.empty(size, device=device)
+        self.terminations = torch.empty(size, device=device)
+
+    def __len__(self) -> int:
+        return self.size if self.full else self.pos
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
+        i = self.pos
+        self.obs[i] = torch.as_tensor(obs.ravel())
+        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
+        self.actions[i] = torch.as_tensor(action.ravel())
+        self.rewards[i] = float(reward)
+        self.terminations[i] = float(terminated)
+        self.pos = (i + 1) % self.size
+        self.full = self.full or self.pos == 0
+
+    def state_dict(self) -> dict:
+        """The filled part only."""
+        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
+        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.pos, self.full = state["pos"], state["full"]
+        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
+            getattr(self, k)[: len(state[k])] = state[k]
+
+    def sample(self, n: int) -> Batch:
+        idx = torch.randint(len(self), (n,), device=self.device)
+        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
+
+
+def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr, foreach=True)
+    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
+    return torch.optim.Adam(params, lr=lr, fused=True, capturable=args.cudagraphs and torch.cuda.is_available())
+
+
+def norm_config(args: Args, kind: NormKind) -> "NormConfig":
+    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+
+
+class Nets(NamedTuple):
+    actor: Actor
+    actor_target: Actor  # Actor-II's network
+    qf: Critic
+    qf_target: Critic  # Critic-III's network
+
+
+class Optimizers(NamedTuple):
+    actor: torch.optim.Optimizer
+    qf: torch.optim.Optimizer
+
+
+def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
+    """TD3's target policy smoothing (Fujimoto et al., 2018, eq. 14): clipped Gaussian noise on the target action, kept
+    in the action bounds. DDPG has none: its Critic-III batch (s', mu'(s')) then lies on the graph of mu', and BN in T
+    normalizes it with that degenerate batch's statistics (docs/small-scale/README.md, LQR)."""
+    noise = (torch.randn_like(actions) * args.target_policy_noise).clamp(-args.target_noise_clip, args.target_noise_clip)
+    low, high = actor.action_bias - actor.action_scale, actor.action_bias + actor.action_scale
+    return torch.maximum(torch.minimum(actions + noise * actor.action_scale, high), low)
+
+
+def critic_gradients(data: Batch, nets: Nets, args: Args) -> dict[str, torch.Tensor]:
+    """The critic update's passes (Actor-II, Critic-III, Critic-II), its loss and the loss's gradients."""
+    qf, qf_target = nets.qf, nets.qf_target
+    with torch.no_grad():
+        # Actor-II: the target actor's next action
+        set_mode(nets.actor_target, args.actor_modes[1])
+        next_actions = nets.actor_target(data.next_obs)
+        if args.target_policy_noise > 0:
+            next_actions = smoothed(next_actions, nets.actor_target, args)
+        # Critic-III: y = r + gamma * (1 - done) * Q_target(s', mu'(s'))
+        set_mode(qf_target, args.critic_modes[2])
+        target = data.rewards + args.gamma * (1 - data.terminations) * qf_target(data.next_obs, next_actions)
+    # Critic-II: regress on the buffer's (s_t, a_t)
+    set_mode(qf, args.critic_modes[1])
+    q = qf(data.obs, data.actions)
+    qf_loss = (q - target).square().mean()
+    qf_loss.backward(inputs=list(qf.parameters()))
+    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
+
+
+def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, args: Args) -> dict[str, torch.Tensor]:
+    """The actor update's passes (Actor-I, Critic-I), its loss and the loss's gradients."""
+    actor, qf = nets.actor, nets.qf
+    # Actor-I: a'_t = mu(s_t)
+    set_mode(actor, args.actor_modes[0])
+    pi = actor(data.obs)
+    # Critic-I: Q(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
+    # batch statistics. Only the actor's parameters get gradients (backward(inputs=...)), so
+    # autograd skips the critic's weight gradients.
+    set_mode(qf, args.critic_modes[0])
+    obs, actions = data.obs, pi
+    if buffer_x is not None:
+        obs, actions = torch.cat([obs, buffer_x.obs]), torch.cat([pi, buffer_x.actions])
+    actor_loss = -qf(obs, actions)[: len(pi)].mean()
+    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
+    actor_loss.backward(inputs=list(actor.parameters()))
+    return {
+        "losses/actor_loss": actor_loss.detach(),
+        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
+        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
+        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
+    }
+
+
+def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = "inductor"):
+    """The two update steps main calls, update_critic(data) and update_actor(data, buffer_x): each zeroes the
+    gradients, computes them and steps its optimizer. The one place where --compile and --cudagraphs act: under
+    --compile each step's gradients function is one torch.compile graph, and the optimizers step eagerly around it
+    (dynamo cannot trace them without a graph break); under --cudagraphs each whole step is a CUDA graph, recorded on
+    its tenth call and replayed after that. backend: torch.compile's (the tests compile with lighter ones)."""
+    critic_grads, actor_grads = critic_gradients, actor_gradients
+    if args.compile:
+        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+
+    def update_critic(data: Batch) -> dict[str, torch.Tensor]:
+        optimizers.qf.zero_grad(set_to_none=True)
+        metrics = critic_grads(data, nets, args)
+        optimizers.qf.step()
+        return metrics
+
+    def update_actor(data: Batch, buffer_x: Batch | None) -> dict[str, torch.Tensor]:
+        optimizers.actor.zero_grad(set_to_none=True)
+        metrics = actor_grads(data, buffer_x, nets, args)
+        optimizers.actor.step()
+        return metrics
+
+    if args.cudagraphs:
+        from tensordict.nn import CudaGraphModule
+
+        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
+        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
+        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
+        update_critic, update_actor = CudaGraphModule(update_critic, warmup=warmup), CudaGraphModule(update_actor, warmup=warmup)
+    return update_critic, update_actor
+
+
+def compile_gradients(gradients, backend: str = "inductor"):
+    """A gradients function under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each
+    backward traced into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an
+    integer input rather than a constant to recompile on."""
+    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
+    options = {"fallback_random": True} if backend == "inductor" else None
+    compiled = torch.compile(gradients, fullgraph=True, backend=backend, options=options)
+    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
+
+
+@torch.no_grad()
+def evaluate(
+    actor: Actor, qf: Critic, env: gym.Env, args: Args, device: torch.device, stop: "StopSignals | None" = None
+) -> dict[str, float]:
+    """Deterministic episodes (no exploration noise), every network in E mode; then the normalized Q bias over
+    their (s, a), with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end."""
+    set_mode(actor, "E")
+    episode_returns, all_obs, all_actions, all_g = [], [], [], []
+    for _ in range(args.eval_episodes):
+        obs, _ = env.reset()
+        rewards, done = [], False
+        while not done:
+            action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            all_obs.append(obs.ravel())
+            all_actions.append(action)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            rewards.append(float(reward))
+            done = terminated or truncated
+        episode_returns.append(sum(rewards))
+        all_g.append(discounted_returns(rewards, args.gamma))
+        if stop is not None and stop.received:
+            break
+    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
+    if args.critic_modes[0] == "E" or qf.critic_i_batch is not None:  # in T, Critic-I must have run once
+        obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
+        actions = torch.as_tensor(np.asarray(all_actions), dtype=torch.float32, device=device)
+        metrics |= q_bias(qf.critic_i_q(obs, actions, args.critic_modes[0]).cpu().numpy(), np.concatenate(all_g))
+    return metrics
+
+
+LQR_GRID = 41  # points per axis of the (s, a) grid over [-1, 1]^2 (initial states x the action range)
+
+
+@torch.no_grad()
+def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: torch.device, run_dir: str, step: int) -> dict[str, float]:
+    """Maze-v0: the training episodes' coverage. LQR-v0: the critic against Q* = lqr_q_star on the grid,
+    as ||Q - Q*||_2 / ||Q*||_2 with Q in Critic-I's mode, and the learned gain (least-squares slope of
+    the E-mode action over the grid's states) against -K, as |k - (-K)| / K; the landscapes of both
+    modes go to lqr_landscape_<step>.npz. No running statistic moves."""
+    if args.env_id == "Maze-v0":
+        return {"diagnostics/coverage": env.unwrapped.coverage()}
+    if args.env_id != "LQR-v0" or qf.critic_i_batch is None:  # nothing to draw before the first actor update
+        return {}
+    axis = np.linspace(-1.0, 1.0, LQR_GRID)
+    s, a = np.meshgrid(axis, axis, indexing="ij")  # [s index, a index]
+    q_star = lqr_q_star(s, a, args.gamma)
+    grid_s = torch.as_tensor(s.reshape(-1, 1), dtype=torch.float32, device=device)
+    grid_a = torch.as_tensor(a.reshape(-1, 1), dtype=torch.float32, device=device)
+    # The T landscape is the paper's appendix's (Fig. "vis_epoch"): the grid normalized with the batch statistics
+    # of the last real Critic-I pass (buffer states, Actor-I's actions, the buffer_x rows), the T-mode estimate
+    # that the policy's batch skews and that the actor climbs under Critic-I T; never the grid's own statistics.
+    # The E landscape uses the running statistics.
+    q_t = qf.critic_i_q(grid_s, grid_a, "T").reshape(s.shape).cpu().numpy()
+    q_e = qf.critic_i_q(grid_s, grid_a, "E").reshape(s.shape).cpu().numpy()
+    set_mode(actor, "E")
+    pi = actor(torch.as_tensor(axis[:, None], dtype=torch.float32, device=device))[:, 0].cpu().numpy()
+    gain, K = float(axis @ pi / (axis @ axis)), lqr_solution(args.gamma)["K"]
+    grids = {"s": s, "a": a, "q_train": q_t, "q_eval": q_e, "q_star": q_star, "policy_s": axis, "policy_a": pi, "optimal_a": -K * axis}
+    np.savez(os.path.join(run_dir, f"lqr_landscape_{step}.npz"), step=step, **grids)
+    q = q_t if args.critic_modes[0] == "T" else q_e
+    return {
+        "diagnostics/q_star_error": float(np.linalg.norm(q - q_star) / np.linalg.norm(q_star)),
+        "diagnostics/policy_gain_error": abs(gain + K) / K,
+    }
+
+
+def main(args: Args) -> dict:
+    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
+    run = Run(args)  # --resume, check_args, the run directory and TensorBoard, seeding (the pasted run block, below)
+    args, device = run.args, run.device  # under --resume the resumed run's flags
+
+    env = make_env(args.env_id, args.seed)
+    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL evaluates only after training
+    # (cleanrl_utils/evals: make_env with seed 0, an unseeded reset). Kept: another seed would change every archived evaluation
+    eval_env = make_env(args.env_id, args.seed + 10_000, run.video_dir, args.eval_episodes)
+
+    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
+    qf = Critic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
+    nets = Nets(actor, copy.deepcopy(actor).requires_grad_(False), qf, copy.deepcopy(qf).requires_grad_(False))
+    optimizers = Optimizers(
+        actor=make_optimizer(actor.parameters(), args, args.learning_rate), qf=make_optimizer(qf.parameters(), args, args.learning_rate)
+    )
+    noise_std = actor.action_scale * args.exploration_noise
+    low, high = torch.as_tensor(env.action_space.low, device=device), torch.as_tensor(env.action_space.high, device=device)
+    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+    update_critic, update_actor = update_steps(nets, optimizers, args)  # eager, --compile or --cudagraphs
+
+    saved = {"actor": actor, "actor_target": nets.actor_target, "qf": qf, "qf_target": nets.qf_target}  # what a checkpoint holds
+    saved |= {"q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor, "buffer": rb}
+    saved |= {"maze": env.unwrapped} if args.env_id == "Maze-v0" else {}  # its visited grid, for the coverage
+    run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
+    obs, _ = env.reset(seed=None if run.resumed else args.seed)  # a resumed env's RNG goes on as saved; its episode restarts
+    metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
+
+    def evaluation() -> dict[str, float]:
+        result = evaluate(actor, qf, eval_env, args, device, run.stop)
+        if run.stop.received:  # cut short: the run discards it, so no landscape is written either
+            return result
+        return result | toy_diagnostics(env, actor, qf, args, device, run.dir, run.summary["steps"])
+
+    with run.start(saved, env_generators(env, eval_env)):
+        if run.evaluation_due():  # a resumed run first repeats an evaluation that a stop signal cut short
+            run.log_evaluation(evaluation())
+        for global_step in run.steps():
+            # ALGO LOGIC: acting (acting never updates running statistics)
+            if global_step < args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                set_mode(actor, "E")
+                with torch.no_grad():
+                    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
+                    action = torch.clamp(action + noise_std * torch.randn_like(action), low, high)
+                action = action.cpu().numpy()
+
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            if "episode" in info:
+                run.log_episode(global_step, info["episode"]["r"], info["episode"]["l"])
+            # a truncated step stores its real next observation and bootstraps through it
+            rb.add(obs, action, reward, next_obs, terminated)
+            obs = env.reset()[0] if terminated or truncated else next_obs
+
+            # ALGO LOGIC: training (from step learning_starts on; CleanRL's `>` starts one step later)
+            if global_step >= args.learning_starts:
+                data = rb.sample(args.batch_size)
+                metrics |= update_critic(data)
+                if global_step % args.policy_frequency == 0:
+                    buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    metrics |= update_actor(data, buffer_x)
+                    update_target(actor, nets.actor_target, args.tau, args.target_norm_stats)
+                    update_target(qf, nets.qf_target, args.tau, args.target_norm_stats)
+                run.summary["updates"] += 1
+                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
+                    run.log_metrics(global_step, metrics)
+
+            if run.evaluation_due():  # every --eval-freq steps, and after the last
+                run.log_evaluation(evaluation())
+
+    if args.save_model:
+        torch.save({k: net.state_dict() for k, net in nets._asdict().items()}, os.path.join(run.dir, "model.pt"))
+    env.close()
+    eval_env.close()
+    return run.summary
 
 
 class ConfigError(ValueError):
@@ -217,23 +571,24 @@ def check_args(args: Args) -> None:
     probe.close()
     if not isinstance(space, gym.spaces.Box):
         raise ConfigError(
-            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (sdsac_mabn.py handles discrete ones)."
+            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (for discrete actions, sdsac_mabn.py trains on Atari games: --env-id ALE/<Game>-v5)."
+        )
+    if args.cudagraphs and not args.compile:
+        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
+    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
+        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
+    # The online actor's running statistics move only in Actor-I's T pass: Actor-II runs the target actor (its T pass
+    # moves the target's statistics, which --target-norm-stats then averages, overwrites or keeps) and acting runs in E.
+    if args.actor_modes[0] == "E" and args.actor_norm in ("bn", "brn"):
+        print(
+            f"warning: with --actor-modes {args.actor_modes} no pass updates the online actor's running statistics (Actor-I "
+            "runs in E and Actor-II is the target actor), so acting and evaluation normalize with their initial values.",
+            file=sys.stderr,
         )
 
 
-def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
-    """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
-
-
-def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
-    env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
-    env.reset(seed=seed)  # seeded before RecordVideo counts episodes, so its episode 0 is a real one
-    if video_dir:
-        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep % video_every == 0)
-    env = gym.wrappers.RecordEpisodeStatistics(env)
-    env.action_space.seed(seed)
-    return env
+def package_versions() -> dict[str, str]:
+    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
 
 
 # ---- toy environments of the paper: LQR-v0 (appendix, toy example) and Maze-v0 (Sec. 4.2) ----
@@ -391,6 +746,9 @@ class MazeEnv(gym.Env):
 for _toy_id, _toy_env, _toy_steps in (("LQR-v0", LQREnv, 50), ("Maze-v0", MazeEnv, 200)):
     if _toy_id not in gym.registry:  # importing the script twice (tests) must not re-register
         gym.register(id=_toy_id, entry_point=_toy_env, max_episode_steps=_toy_steps)
+
+
+# ---- everything below is pasted verbatim in every script ----
 
 
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
@@ -997,468 +1355,189 @@ class Progress:
 # ---- end of pasted block: run setup and console ----
 
 
-class Actor(nn.Module):
-    """Deterministic policy mu(s), tanh-squashed to the action bounds."""
+# ---- pasted block: run (identical in every script) ----
+# Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
+# built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
+# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it. It calls the script's own
+# check_args and package_versions.
+class Run:
+    """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
+    console, stop signals, divergence, and when to evaluate and to write checkpoints."""
 
-    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
-        self.net = MLP(obs_dim, hidden, act_dim, norm)
-        high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
-        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
-        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs)[0]) * self.action_scale + self.action_bias
-
-
-class Critic(nn.Module):
-    """Q(s, a) -> [B]."""
-
-    def __init__(self, env: gym.Env, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        in_dim = math.prod(env.observation_space.shape) + math.prod(env.action_space.shape)
-        self.net = MLP(in_dim, hidden, 1, norm)
-        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (s, a), for the Q bias
-
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, actions], dim=1))[0, :, 0]
-
-    def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """Q(s, a) as Critic-I computes it, moving no running statistic: in E with the running statistics, in T
-        with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
-        x = torch.cat([obs, actions], dim=1)
-        if letter == "T":
-            return self.net.with_batch_stats(x, self.critic_i_batch)[0, :, 0]
-        set_mode(self, "E")
-        return self.net(x)[0, :, 0]
-
-
-class Batch(NamedTuple):
-    obs: torch.Tensor
-    actions: torch.Tensor
-    rewards: torch.Tensor
-    next_obs: torch.Tensor
-    terminations: torch.Tensor
-
-
-class ReplayBuffer:
-    """A ring buffer of transitions on the training device; sampling never leaves the device."""
-
-    def __init__(self, size: int, obs_dim: int, act_dim: int, device: torch.device):
-        self.size, self.pos, self.full, self.device = size, 0, False, device
-        self.obs = torch.empty(size, obs_dim, device=device)
-        self.next_obs = torch.empty(size, obs_dim, device=device)
-        self.actions = torch.empty(size, act_dim, device=device)
-        self.rewards = torch.empty(size, device=device)
-        self.terminations = torch.empty(size, device=device)
-
-    def __len__(self) -> int:
-        return self.size if self.full else self.pos
-
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminated: bool) -> None:
-        i = self.pos
-        self.obs[i] = torch.as_tensor(obs.ravel())
-        self.next_obs[i] = torch.as_tensor(next_obs.ravel())
-        self.actions[i] = torch.as_tensor(action.ravel())
-        self.rewards[i] = float(reward)
-        self.terminations[i] = float(terminated)
-        self.pos = (i + 1) % self.size
-        self.full = self.full or self.pos == 0
-
-    def state_dict(self) -> dict:
-        """The filled part only."""
-        fields = ("obs", "next_obs", "actions", "rewards", "terminations")
-        return {"pos": self.pos, "full": self.full} | {k: filled_part(getattr(self, k), len(self)) for k in fields}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.pos, self.full = state["pos"], state["full"]
-        for k in ("obs", "next_obs", "actions", "rewards", "terminations"):
-            getattr(self, k)[: len(state[k])] = state[k]
-
-    def sample(self, n: int) -> Batch:
-        idx = torch.randint(len(self), (n,), device=self.device)
-        return Batch(self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminations[idx])
-
-
-def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
-    if args.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=lr, foreach=True)
-    # a step recorded in a CUDA graph (--cudagraphs) keeps its step counts on the device: capturable
-    return torch.optim.Adam(params, lr=lr, fused=True, capturable=args.cudagraphs and torch.cuda.is_available())
-
-
-def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
-    """TD3's target policy smoothing (Fujimoto et al., 2018, eq. 14): clipped Gaussian noise on the target action, kept
-    in the action bounds. DDPG has none: its Critic-III batch (s', mu'(s')) then lies on the graph of mu', and BN in T
-    normalizes it with that degenerate batch's statistics (docs/small-scale/README.md, LQR)."""
-    noise = (torch.randn_like(actions) * args.target_policy_noise).clamp(-args.target_noise_clip, args.target_noise_clip)
-    low, high = actor.action_bias - actor.action_scale, actor.action_bias + actor.action_scale
-    return torch.maximum(torch.minimum(actions + noise * actor.action_scale, high), low)
-
-
-def critic_passes(data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, args: Args) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
-    with torch.no_grad():
-        # Actor-II: the target actor's next action
-        set_mode(actor_target, args.actor_modes[1])
-        next_actions = actor_target(data.next_obs)
-        if args.target_policy_noise > 0:
-            next_actions = smoothed(next_actions, actor_target, args)
-        # Critic-III: y = r + gamma * (1 - done) * Q_target(s', mu'(s'))
-        set_mode(qf_target, args.critic_modes[2])
-        target = data.rewards + args.gamma * (1 - data.terminations) * qf_target(data.next_obs, next_actions)
-    # Critic-II: regress on the buffer's (s_t, a_t)
-    set_mode(qf, args.critic_modes[1])
-    q = qf(data.obs, data.actions)
-    qf_loss = (q - target).square().mean()
-    qf_loss.backward(inputs=list(qf.parameters()))
-    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
-
-
-def update_critic(
-    data: Batch, actor_target: Actor, qf: Critic, qf_target: Critic, q_optimizer: torch.optim.Optimizer, args: Args, passes=critic_passes
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, actor_target, qf, qf_target, args)
-    q_optimizer.step()
-    return metrics
-
-
-def actor_passes(data: Batch, mix: Batch | None, actor: Actor, qf: Critic, args: Args) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
-    # Actor-I: a'_t = mu(s_t)
-    set_mode(actor, args.actor_modes[0])
-    pi = actor(data.obs)
-    # Critic-I: Q(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
-    # batch statistics. Only the actor's parameters get gradients (backward(inputs=...)), so
-    # autograd skips the critic's weight gradients.
-    set_mode(qf, args.critic_modes[0])
-    obs, actions = data.obs, pi
-    if mix is not None:
-        obs, actions = torch.cat([obs, mix.obs]), torch.cat([pi, mix.actions])
-    actor_loss = -qf(obs, actions)[: len(pi)].mean()
-    qf.critic_i_batch = torch.cat([obs, actions.detach()], dim=1)
-    actor_loss.backward(inputs=list(actor.parameters()))
-    return {
-        "losses/actor_loss": actor_loss.detach(),
-        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
-        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
-        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
-    }
-
-
-def update_actor(
-    data: Batch, mix: Batch | None, actor: Actor, qf: Critic, actor_optimizer: torch.optim.Optimizer, args: Args, passes=actor_passes
-) -> dict[str, torch.Tensor]:
-    """One actor step, the optimizer eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, actor, qf, args)
-    actor_optimizer.step()
-    return metrics
-
-
-@torch.no_grad()
-def evaluate(actor: Actor, qf: Critic, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None) -> dict[str, float]:
-    """Deterministic episodes (no exploration noise), every network in E mode; then the normalized Q bias over
-    their (s, a), with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end."""
-    set_mode(actor, "E")
-    episode_returns, all_obs, all_actions, all_g = [], [], [], []
-    for _ in range(args.eval_episodes):
-        obs, _ = env.reset()
-        rewards, done = [], False
-        while not done:
-            action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
-            all_obs.append(obs.ravel())
-            all_actions.append(action)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            rewards.append(float(reward))
-            done = terminated or truncated
-        episode_returns.append(sum(rewards))
-        all_g.append(discounted_returns(rewards, args.gamma))
-        if stop is not None and stop.received:
-            break
-    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
-    if args.critic_modes[0] == "E" or qf.critic_i_batch is not None:  # in T, Critic-I must have run once
-        obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
-        actions = torch.as_tensor(np.asarray(all_actions), dtype=torch.float32, device=device)
-        metrics |= q_bias(qf.critic_i_q(obs, actions, args.critic_modes[0]).cpu().numpy(), np.concatenate(all_g))
-    return metrics
-
-
-LQR_GRID = 41  # points per axis of the (s, a) grid over [-1, 1]^2 (initial states x the action range)
-
-
-@torch.no_grad()
-def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: torch.device, run_dir: str, step: int) -> dict[str, float]:
-    """Maze-v0: the training episodes' coverage. LQR-v0: the critic against Q* = lqr_q_star on the grid,
-    as ||Q - Q*||_2 / ||Q*||_2 with Q in Critic-I's mode, and the learned gain (least-squares slope of
-    the E-mode action over the grid's states) against -K, as |k - (-K)| / K; the landscapes of both
-    modes go to lqr_landscape_<step>.npz. No running statistic moves."""
-    if args.env_id == "Maze-v0":
-        return {"diagnostics/coverage": env.unwrapped.coverage()}
-    if args.env_id != "LQR-v0" or qf.critic_i_batch is None:  # nothing to draw before the first actor update
-        return {}
-    axis = np.linspace(-1.0, 1.0, LQR_GRID)
-    s, a = np.meshgrid(axis, axis, indexing="ij")  # [s index, a index]
-    q_star = lqr_q_star(s, a, args.gamma)
-    grid_s = torch.as_tensor(s.reshape(-1, 1), dtype=torch.float32, device=device)
-    grid_a = torch.as_tensor(a.reshape(-1, 1), dtype=torch.float32, device=device)
-    # The T landscape is the paper's appendix's (Fig. "vis_epoch"): the grid normalized with the batch statistics
-    # of the last real Critic-I pass (buffer states, Actor-I's actions, the buffer_x rows), the T-mode estimate
-    # that the policy's batch skews and that the actor climbs under Critic-I T; never the grid's own statistics.
-    # The E landscape uses the running statistics.
-    q_t = qf.critic_i_q(grid_s, grid_a, "T").reshape(s.shape).cpu().numpy()
-    q_e = qf.critic_i_q(grid_s, grid_a, "E").reshape(s.shape).cpu().numpy()
-    set_mode(actor, "E")
-    pi = actor(torch.as_tensor(axis[:, None], dtype=torch.float32, device=device))[:, 0].cpu().numpy()
-    gain, K = float(axis @ pi / (axis @ axis)), lqr_solution(args.gamma)["K"]
-    grids = {"s": s, "a": a, "q_train": q_t, "q_eval": q_e, "q_star": q_star, "policy_s": axis, "policy_a": pi, "optimal_a": -K * axis}
-    np.savez(os.path.join(run_dir, f"lqr_landscape_{step}.npz"), step=step, **grids)
-    q = q_t if args.critic_modes[0] == "T" else q_e
-    return {
-        "diagnostics/q_star_error": float(np.linalg.norm(q - q_star) / np.linalg.norm(q_star)),
-        "diagnostics/policy_gain_error": abs(gain + K) / K,
-    }
-
-
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
-    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
-    options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
-    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
-
-
-def norm_config(args: Args, kind: NormKind) -> NormConfig:
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
-
-
-def package_versions() -> dict[str, str]:
-    return {name: version(name) for name in ("torch", "gymnasium", "mujoco", "numpy", "tyro", "tensorboard")}
-
-
-def main(args: Args) -> dict:
-    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    show_warnings_once()
-    args, ckpt = resume_args(args)
-    check_args(args)
-    if args.cudagraphs and not args.compile:
-        raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
-    if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
-        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
-    # The online actor's running statistics move only in Actor-I's T pass: Actor-II runs the target actor (its T pass
-    # moves the target's statistics, which --target-norm-stats then averages, overwrites or keeps) and acting runs in E.
-    if args.actor_modes[0] == "E" and args.actor_norm in ("bn", "brn"):
-        print(
-            f"warning: with --actor-modes {args.actor_modes} no pass updates the online actor's running statistics (Actor-I "
-            "runs in E and Actor-II is the target actor), so acting and evaluation normalize with their initial values.",
-            file=sys.stderr,
-        )
-    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
-    run_name = os.path.basename(run_dir)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
-    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
-    if not ckpt:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
-
-    env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL evaluates only after training
-    # (cleanrl_utils/evals: make_env with seed 0, an unseeded reset). Kept: another seed would change every archived evaluation
-    eval_env = make_env(
-        args.env_id, args.seed + 10_000, os.path.join(run_dir, "videos") if args.capture_video else None, args.eval_episodes
-    )
-
-    actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
-    qf = Critic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    actor_target, qf_target = copy.deepcopy(actor), copy.deepcopy(qf)
-    actor_target.requires_grad_(False)
-    qf_target.requires_grad_(False)
-    q_optimizer = make_optimizer(qf.parameters(), args, args.learning_rate)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.learning_rate)
-    noise_std = actor.action_scale * args.exploration_noise
-    low, high = torch.as_tensor(env.action_space.low, device=device), torch.as_tensor(env.action_space.high, device=device)
-    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
-
-    # The update steps: eager; under --compile each step's passes, losses and gradients as one graph; under
-    # --cudagraphs each whole step (optimizer included) recorded on its tenth call and replayed after that.
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, actor_target, qf, qf_target, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(data, mix, actor, qf, actor_optimizer, args, actor_step_passes)
-
-    if args.cudagraphs:
-        from tensordict.nn import CudaGraphModule
-
-        # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
-        # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
-        warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
-        critic_step, actor_step = CudaGraphModule(critic_step, warmup=warmup), CudaGraphModule(actor_step, warmup=warmup)
-
-    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
-    metrics: dict[str, torch.Tensor] = {}
-    objects = {"actor": actor, "actor_target": actor_target, "qf": qf, "qf_target": qf_target}
-    objects |= {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer}
-    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
-    objects |= {"maze": env.unwrapped} if args.env_id == "Maze-v0" else {}  # its visited grid, for the coverage
-    start_step, eval_due = 0, False
-    if ckpt:
-        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
-        start_step, summary, metrics = ckpt["step"], loop["summary"], loop["metrics"]
-        start_time, update_start, eval_time = restore_clock(loop["clock"])
-        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
-        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
-    else:
-        obs, _ = env.reset(seed=args.seed)
-    progress = Progress(args.total_timesteps, start_step)
-    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
-    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
-
-    def checkpoint() -> str:
-        loop = {"summary": summary, "metrics": metrics, "clock": clock_state(start_time, update_start, eval_time), "eval_due": eval_due}
-        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
-
-    def evaluation() -> bool:
-        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
-        and the resumed run evaluates again)."""
-        nonlocal eval_time
-        t = time.time()
-        result = evaluate(actor, qf, eval_env, args, device, stop)
-        if not stop.received:
-            result |= toy_diagnostics(env, actor, qf, args, device, run_dir, summary["steps"])
-        eval_time += (time.time() - t) if update_start else 0.0
-        if stop.received:
-            return False
-        for k, v in result.items():
-            writer.add_scalar(k, v, summary["steps"] - 1)
-        ret = result["eval/episodic_return"]
-        summary["final_eval_return"] = ret
-        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
-        progress.write(
-            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
-        )
-        return True
-
-    stop = StopSignals()
-    try:
-        if eval_due:
-            eval_due = not evaluation()
-        for global_step in range(start_step, args.total_timesteps):
-            # ALGO LOGIC: put action logic here (acting never updates running statistics)
-            if global_step < args.learning_starts:
-                action = env.action_space.sample()
-            else:
-                set_mode(actor, "E")
-                with torch.no_grad():
-                    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
-                    action = torch.clamp(action + noise_std * torch.randn_like(action), low, high)
-                action = action.cpu().numpy()
-
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            if "episode" in info:
-                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
-                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
-                progress.last_return = float(info["episode"]["r"])
-            # a truncated step stores its real next observation and bootstraps through it
-            rb.add(obs, action, reward, next_obs, terminated)
-            obs = env.reset()[0] if terminated or truncated else next_obs
-
-            # ALGO LOGIC: training (from step learning_starts on; CleanRL's `>` starts one step later)
-            if global_step >= args.learning_starts:
-                if update_start is None:
-                    update_start = time.time()
-                data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
-                if global_step % args.policy_frequency == 0:
-                    mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                    metrics |= actor_step(data, mix)  # update_actor
-                    update_target(actor, actor_target, args.tau, args.target_norm_stats)
-                    update_target(qf, qf_target, args.tau, args.target_norm_stats)
-                summary["updates"] += 1
-
-                if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
-                    values = {k: v.item() for k, v in metrics.items()}
-                    for k, v in values.items():
-                        writer.add_scalar(k, v, global_step)
-                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
-                    if not all(math.isfinite(v) for v in values.values()):
-                        summary["steps"] = global_step + 1
-                        summary["status"] = "diverged"
-                        print(f"diverged at step {global_step + 1}: a loss or Q value is not finite", file=sys.stderr)
-                        break
-
-            summary["steps"] = global_step + 1
-            progress.step(summary["steps"])
-            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
-                eval_due = not evaluation()
-            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
-            stopping = stop.received  # read once: a signal arriving now is handled after the next step
-            if stopping or due:
-                path = checkpoint()
-            if stopping:
-                summary["status"] = "interrupted"
-                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
-                break
-        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
-            if args.checkpoint_freq or eval_due:
-                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
-            if summary["status"] == "running":
-                summary["status"] = "interrupted" if eval_due else "completed"
-    except KeyboardInterrupt:
-        summary["status"] = "interrupted"
-    finally:
-        stop.restore()
-        now = time.time()
-        summary["wall_time_s"] = now - start_time
-        update_time = now - update_start - eval_time if update_start else 0.0
-        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        if args.save_model:
-            torch.save(
-                {
-                    "actor": actor.state_dict(),
-                    "qf": qf.state_dict(),
-                    "actor_target": actor_target.state_dict(),
-                    "qf_target": qf_target.state_dict(),
-                },
-                os.path.join(run_dir, "model.pt"),
+    def __init__(self, args: Args):
+        """Take a resumed run's flags (--resume), check them, then make the run directory, config.json and the
+        TensorBoard writer and seed the RNGs: all before any environment or network exists."""
+        show_warnings_once()
+        self.args, self.ckpt = resume_args(args)
+        args, self.resumed = self.args, self.ckpt is not None
+        check_args(args)
+        name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        self.dir = checkpoint_run_dir(self.ckpt) if self.ckpt else os.path.join("runs", name)
+        if args.track:
+            try:
+                import wandb
+            except ImportError:
+                raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
+            name = os.path.basename(self.dir)
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=vars(args),
+                name=name,
+                save_code=True,
             )
-        env.close()
-        eval_env.close()
-        writer.close()
-    summary["run_dir"] = run_dir
-    return summary
+        os.makedirs(self.dir, exist_ok=True)
+        with open(os.path.join(self.dir, "config.json"), "w") as f:
+            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+        # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
+        self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
+        if not self.ckpt:
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+        self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
+        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+        self.metrics: dict = {}  # the latest value of each logged loss, which checkpoints save
+        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
+
+    def resume(self, saved: dict, generators: dict) -> None:
+        """Under --resume, load the checkpoint into `saved` (name -> network, optimizer, buffer or tensor) and
+        `generators` (numpy RNGs besides the global ones), and go on with its counters, clocks and last losses."""
+        if not self.ckpt:
+            return
+        loop = restore_checkpoint(self.ckpt, saved, generators)
+        self.summary, self.metrics = loop["summary"], loop["metrics"]
+        self.counters = {k: v for k, v in loop.items() if k not in ("summary", "metrics", "clock", "eval_due")}
+        self.start_time, self.update_start, self.eval_time = restore_clock(loop["clock"])
+        self.eval_pending = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
+
+    def start(self, saved: dict, generators: dict, unit: str = "step", every: int = 1) -> "Run":
+        """Start the clocks, the console and the stop signals; `saved` and `generators` are what each checkpoint saves
+        (the replay buffer, named "buffer", unless --no-checkpoint-buffer). A loop step is `every` steps of the run's
+        unit (DrQ-v2: a step of the agent is --action-repeat frames). Leaving the `with` block ends the run."""
+        self.saved, self.generators, self.unit, self.every = saved, generators, unit, every
+        if not self.resumed:
+            self.start_time = time.time()
+        self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
+        self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
+        begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
+        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}")
+        self.stop = StopSignals()
+        return self
+
+    def __enter__(self) -> "Run":
+        return self
+
+    def steps(self):
+        """The loop's steps, from the first one not done (0, or a resumed run's next) to the last of --total-timesteps.
+        Between two steps: progress on the console, a checkpoint every --checkpoint-freq, and the end of the loop on a
+        divergence or a stop signal (after a checkpoint). After the last: a final checkpoint, status completed.
+        During a step, summary["steps"] counts it as done (what its logs and evaluation are written at)."""
+        args, every, last = self.args, self.every, self.args.total_timesteps // self.every
+        if self.summary["status"] != "running":  # the repeated evaluation of a resumed run diverged
+            return
+        for step in range(self.summary["steps"] // every, last):
+            if self.update_start is None and step * every >= args.learning_starts:
+                self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
+                self.progress.restart(step * every)
+                self.progress.warmup_until = None
+                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+            self.summary["steps"], self.in_step = (step + 1) * every, True
+            yield step
+            self.in_step = False
+            if self.summary["status"] != "running":  # diverged
+                return
+            steps = self.summary["steps"]
+            self.progress.step(steps)
+            stopping = self.stop.received  # read once: a signal arriving now is handled after the next step
+            if stopping or (args.checkpoint_freq and steps % args.checkpoint_freq < every and step < last - 1):
+                path = self.checkpoint()
+            if stopping:
+                self.summary["status"] = "interrupted"
+                print(f"{stopping}: wrote {path}; continue with --resume {self.dir}", file=sys.stderr, flush=True)
+                return
+        if args.checkpoint_freq or self.eval_pending:
+            self.checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
+        if self.summary["status"] == "running":
+            self.summary["status"] = "interrupted" if self.eval_pending else "completed"
+
+    def log_episode(self, step: int, episodic_return: float, length: int) -> None:
+        self.writer.add_scalar("charts/episodic_return", episodic_return, step)
+        self.writer.add_scalar("charts/episodic_length", length, step)
+        self.progress.last_return = float(episodic_return)
+
+    def log_metrics(self, step: int, metrics: dict) -> None:
+        """Write the losses and diagnostics (device tensors: this is the loop's only host sync) and charts/SPS at
+        `step`. A value that is not finite ends the run as diverged after this step."""
+        values = {k: float(v) for k, v in metrics.items()}
+        for k, v in values.items():
+            self.writer.add_scalar(k, v, step)
+        self.writer.add_scalar("charts/SPS", int(self.summary["steps"] / (time.time() - self.start_time)), step)
+        if not all(math.isfinite(v) for v in values.values()):
+            self.diverged(self.summary["steps"], "a loss or Q value")
+
+    def evaluation_due(self) -> bool:
+        """In the loop: whether this step ends an --eval-freq interval or the run. Before it: whether a resumed run
+        repeats an evaluation that a stop signal cut short. When it is due, the evaluation's clock starts."""
+        steps, last = self.summary["steps"], self.args.total_timesteps // self.every * self.every
+        if self.in_step:
+            due = steps % self.args.eval_freq < self.every or steps == last
+        else:
+            due = self.eval_pending
+        due = due and self.summary["status"] == "running"
+        if due:
+            self.eval_start = time.time()
+        return due
+
+    def log_evaluation(self, result: dict[str, float]) -> None:
+        """Log an evaluation at the step just done, unless a stop signal cut it short: then nothing is logged and a
+        resumed run repeats it. A return that is not finite ends the run as diverged."""
+        self.eval_time += (time.time() - self.eval_start) if self.update_start else 0.0
+        self.eval_pending = bool(self.stop.received)
+        if self.eval_pending:
+            return
+        steps = self.summary["steps"]
+        for k, v in result.items():
+            self.writer.add_scalar(k, v, steps - self.every)
+        ret = result["eval/episodic_return"]
+        if not math.isfinite(ret):
+            self.diverged(steps, "the evaluation return")
+            return
+        self.summary["final_eval_return"] = ret
+        self.summary["best_eval_return"] = max(ret, self.summary["best_eval_return"] or -math.inf)
+        sps = int(steps / (time.time() - self.start_time))
+        self.progress.write(f"{self.unit} {steps}/{self.args.total_timesteps}  eval return {ret:.1f}  SPS {sps}")
+
+    def diverged(self, steps: int, what: str) -> None:
+        self.summary["steps"], self.summary["status"] = steps, "diverged"
+        print(f"diverged at step {steps}: {what} is not finite", file=sys.stderr)
+
+    def checkpoint(self) -> str:
+        saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
+        clock = clock_state(self.start_time, self.update_start, self.eval_time)
+        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
+
+    def __exit__(self, kind, error, traceback) -> bool:
+        """Write summary.json and close TensorBoard however the loop ended. A second Ctrl-C (KeyboardInterrupt) ends
+        the run here, as interrupted."""
+        self.stop.restore()
+        if kind is KeyboardInterrupt:
+            self.summary["status"] = "interrupted"
+            self.summary["steps"] -= self.every if self.in_step else 0  # the step under way is not done
+        now = time.time()
+        self.summary["wall_time_s"] = now - self.start_time
+        update_time = now - self.update_start - self.eval_time if self.update_start else 0.0
+        self.summary["update_sps"] = self.summary["updates"] / update_time if update_time > 0 else None
+        with open(os.path.join(self.dir, "summary.json"), "w") as f:
+            json.dump(self.summary, f, indent=2)
+        self.writer.close()
+        self.summary["run_dir"] = self.dir
+        return kind is KeyboardInterrupt
+
+
+# ---- end of pasted block: run ----
 
 
 if __name__ == "__main__":
