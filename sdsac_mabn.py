@@ -210,6 +210,820 @@ class Args:
     shapes the run (env, sizes, norms, modes, ...) is refused"""
 
 
+def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
+    """The numpy Generators of the environments (no-op resets draw from them), which a checkpoint saves
+    besides the global RNGs. ALE's own emulator state restarts with the env (sticky actions are off)."""
+    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+
+
+class EpisodicLife(gym.Wrapper):
+    """DQN's episodic life, for training only: a lost life ends the learner's episode (a termination), and
+    reset() then goes on with the same game by one no-op step instead of restarting it."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.lives, self.game_over = 0, True
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.game_over = terminated or truncated
+        life_lost = 0 < info["lives"] < self.lives
+        self.lives = info["lives"]
+        return obs, reward, terminated or life_lost, truncated, info
+
+    def reset(self, **kwargs):
+        if self.game_over:
+            obs, info = self.env.reset(**kwargs)
+        else:
+            obs, _, terminated, truncated, info = self.env.step(0)  # action 0 is NOOP in every ALE game
+            if terminated or truncated:
+                obs, info = self.env.reset(**kwargs)
+        self.lives, self.game_over = info["lives"], False
+        return obs, info
+
+
+class FireReset(gym.Wrapper):
+    """Press FIRE after every reset, as both references do (the SD-SAC authors' FireResetEnv, CleanRL's via
+    SB3): Breakout and games like it stand still until FIRE is pressed, and a greedy policy that never picks
+    FIRE would stall a whole evaluation game until ALE's frame cap. Wrapping EpisodicLife, it follows every
+    lost life in training; in evaluation a game's start (as theirs). Only games with FIRE get it."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.fire = env.unwrapped.get_action_meanings().index("FIRE")
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        obs, _, terminated, truncated, info = self.env.step(self.fire)
+        if terminated or truncated:  # FIRE itself ended the episode (a lost life): begin the next one
+            obs, info = self.env.reset()
+        return obs, info
+
+
+def make_env(env_id: str, seed: int, train: bool, max_frames: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
+    """The standard Atari preprocessing. Training adds episodic life and sign-clipped rewards; evaluation
+    plays full games with raw rewards. The episode statistics are those of full games and raw rewards."""
+    env = gym.make(
+        env_id,
+        frameskip=1,
+        repeat_action_probability=0.0,
+        max_num_frames_per_episode=max_frames,
+        render_mode="rgb_array" if video_dir else None,
+    )
+    if video_dir:
+        # episode 0 is the seeding reset in main(); evaluation k's first episode is then 1 + k * video_every
+        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep > 0 and (ep - 1) % video_every == 0)
+    env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
+    env = gym.wrappers.RecordEpisodeStatistics(env)
+    if train:
+        env = EpisodicLife(env)
+        env = gym.wrappers.TransformReward(env, lambda r: float(np.sign(r)))
+    if "FIRE" in env.unwrapped.get_action_meanings():
+        env = FireReset(env)
+    env = gym.wrappers.FrameStackObservation(env, FRAME_STACK)
+    env.action_space.seed(seed)
+    return env
+
+
+class Encoder(nn.Module):
+    """The Nature-DQN convolutions (Mnih et al., 2015): uint8 frames [B, 4, H, W] -> features [B, 3136]."""
+
+    def __init__(self, obs_shape: tuple[int, ...]):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(obs_shape[0], 32, kernel_size=8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, kernel_size=4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            self.out_dim = self.net(torch.zeros(1, *obs_shape)).shape[1]
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs.float() / 255.0)  # the authors' code feeds raw 0-255 pixels (module docstring)
+
+
+class Actor(nn.Module):
+    """Categorical policy head on the encoder's features: [B, F] -> logits [B, |A|]."""
+
+    def __init__(self, feature_dim: int, n_actions: int, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        self.net = MLP(feature_dim, hidden, n_actions, norm)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)[0]
+
+
+class TwinCritic(nn.Module):
+    """Q1 and Q2 heads as one ensemble of two MLPs on the encoder's features: [B, F] -> [2, B, |A|]."""
+
+    def __init__(self, feature_dim: int, n_actions: int, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        self.net = MLP(feature_dim, hidden, n_actions, norm, members=2)
+        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (features), for the Q bias
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)
+
+    def critic_i_q(self, features: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
+        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
+        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        if letter == "T":
+            q = self.net.with_batch_stats(features, self.critic_i_batch)
+        else:
+            set_mode(self, "E")
+            q = self.net(features)
+        return at_actions(q, actions)
+
+
+def policy(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Action probabilities, their logs, and the entropy of pi(.|s)."""
+    log_probs = F.log_softmax(logits, dim=-1)
+    probs = log_probs.exp()
+    return probs, log_probs, -(probs * log_probs).sum(-1)
+
+
+def at_actions(q: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Q of each member at the given actions: [E, B, |A|], [B] -> [E, B]."""
+    return q.gather(2, actions.view(1, -1, 1).expand(len(q), -1, 1)).squeeze(2)
+
+
+def twin_reduce(q: torch.Tensor, avg_q: bool) -> torch.Tensor:
+    """SD-SAC's double average Q (the mean of the two critics), or discrete SAC's min."""
+    return q.mean(0) if avg_q else q.min(0).values
+
+
+def q_clip_loss(q: torch.Tensor, q_anchor: torch.Tensor, target: torch.Tensor, c: float) -> torch.Tensor:
+    """SD-SAC's Q-clip, per critic k: max(MSE(Q_k, y), MSE(Qbar_k + clip(Q_k - Qbar_k, -c, c), y)),
+    summed over k. Qbar_k is the target critic k at the buffer's (s_t, a_t) and the max is taken between
+    the two batch means, as in the authors' code. q, q_anchor: [2, B]; target: [B]."""
+    clipped = q_anchor + (q - q_anchor).clamp(-c, c)
+    plain_mse = (q - target).square().mean(1)
+    clipped_mse = (clipped - target).square().mean(1)
+    return torch.maximum(plain_mse, clipped_mse).sum()
+
+
+def entropy_penalty(entropy: torch.Tensor, old_entropy: torch.Tensor, beta: float) -> torch.Tensor:
+    """SD-SAC's entropy penalty: beta * mean((H(pi(.|s_t)) - H_old(s_t))^2)."""
+    return beta * (entropy - old_entropy).square().mean()
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor  # uint8 [B, 4, H, W], s_t
+    actions: torch.Tensor  # int64 [B]
+    returns: torch.Tensor  # sum_{k<m} gamma^k r_{t+k}, with m <= n cut at the episode's end
+    next_obs: torch.Tensor  # uint8 [B, 4, H, W], s_{t+m}
+    discounts: torch.Tensor  # gamma^m, or 0 when the window ends in a termination
+    old_entropy: torch.Tensor  # the acting policy's entropy at s_t, recorded at collection time
+
+
+GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
+
+
+def buffer_device(nbytes: int, device: torch.device, mem_get_info=None) -> torch.device:
+    """Where a replay buffer's `nbytes` of frames live: on the training device when it is a GPU with GPU_BUFFER_SHARE
+    of its free memory to spare for them (batches are then gathered there), else in host memory (batches are gathered
+    there and copied over). `mem_get_info` stands in for torch.cuda.mem_get_info in tests."""
+    if device.type != "cuda":
+        return torch.device("cpu")
+    free, _ = (mem_get_info or torch.cuda.mem_get_info)(device)
+    return device if nbytes <= GPU_BUFFER_SHARE * free else torch.device("cpu")
+
+
+def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """x on `device` without making the host wait: from host memory to a GPU through pinned (page-locked) memory and a
+    non-blocking copy; a tensor already on `device` as it is."""
+    if x.device.type != "cpu" or device.type == "cpu":
+        return x.to(device)
+    staged = torch.empty(x.shape, dtype=x.dtype, pin_memory=device.type == "cuda")
+    return staged.copy_(x).to(device, non_blocking=True)
+
+
+class ReplayBuffer:
+    """A ring of frames, each frame stored once (uint8); frame stacks and n-step returns are rebuilt by
+    index and never cross an episode's boundary.
+
+    Slot p holds the newest frame of one observation and, when an action was taken there, the transition
+    from it. An episode of T steps takes T + 1 slots: its last slot is the final observation, kept so that a
+    truncated episode bootstraps from its real last state; it is never sampled as a transition. Stacks at
+    an episode's start repeat its first frame, as FrameStackObservation pads. Slots are counted absolutely
+    (they never wrap); transition k lives at slot trans_slot[k % size], and the sampleable transitions are a
+    contiguous range of k tracked on the host, so sampling needs no device sync and no rejection.
+
+    Every tensor lives on `storage` (the training GPU when it holds them, see buffer_device; else host memory) and
+    batches go to `device`. k is drawn on the host (torch's CPU generator, so the batches do not depend on where the
+    buffer lives), its slots are one copy to `storage`, and the index arithmetic and the gather run there; from host
+    memory to a GPU, the frames are gathered into pinned memory and every copy is non-blocking.
+    """
+
+    TENSORS = ("frames", "first", "actions", "rewards", "terminations", "ends", "entropies")  # what a checkpoint saves (and trans_slot)
+    COUNTERS = ("written", "episode_first", "transitions", "lo", "hi")
+
+    def __init__(
+        self, size: int, frame_shape: tuple[int, ...], n_step: int, gamma: float, device: torch.device, storage: torch.device | None = None
+    ):
+        self.size, self.n_step, self.device = size, n_step, device
+        self.storage = storage = device if storage is None else storage
+        self.frames = torch.zeros(size, *frame_shape, dtype=torch.uint8, device=storage)
+        self.first = torch.zeros(size, dtype=torch.int64, device=storage)  # absolute slot of the episode's first frame
+        self.actions = torch.zeros(size, dtype=torch.int64, device=storage)
+        self.rewards = torch.zeros(size, device=storage)
+        self.terminations = torch.zeros(size, device=storage)
+        self.ends = torch.zeros(size, device=storage)  # 1 where the transition ends its episode (termination or truncation)
+        self.entropies = torch.zeros(size, device=storage)
+        self.trans_slot_host = np.zeros(size, dtype=np.int64)  # absolute slot of transition k, at k % size
+        self.discount_powers = gamma ** torch.arange(n_step + 1, device=storage, dtype=torch.float32)
+        self.written = 0  # absolute slots written
+        self.episode_first = 0
+        self.transitions, self.lo, self.hi = 0, 0, 0  # transitions stored; sampleable ones are [lo, hi)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, k).nbytes for k in self.TENSORS) + self.trans_slot_host.nbytes
+
+    def __len__(self) -> int:
+        return self.hi - self.lo
+
+    def _write_frame(self, frame: np.ndarray) -> None:
+        p = self.written % self.size
+        # on a GPU, neither waits for it: a non-blocking copy (the driver stages the frame) and a fill kernel (x[p] = v
+        # copies a CPU scalar and syncs in recent torch, pytorch#186482; x[p : p + 1] = v is a fill)
+        self.frames[p].copy_(torch.as_tensor(frame), non_blocking=True)
+        self.first[p : p + 1] = self.episode_first
+        self.written += 1
+        self._advance()
+
+    def _advance(self) -> None:
+        """A transition is sampleable once its stack's oldest frame is live and its n-step window written."""
+        while self.lo < self.transitions and self.trans_slot_host[self.lo % self.size] < self.written - self.size + FRAME_STACK - 1:
+            self.lo += 1
+        while self.hi < self.transitions and self.trans_slot_host[self.hi % self.size] <= self.written - 1 - self.n_step:
+            self.hi += 1
+        self.hi = max(self.hi, self.lo)
+
+    def start(self, frame: np.ndarray) -> None:
+        """The first observation's newest frame of a new episode."""
+        self.episode_first = self.written
+        self._write_frame(frame)
+
+    def add(self, action: int, reward: float, terminated: bool, ended: bool, entropy: torch.Tensor | float, next_frame: np.ndarray) -> None:
+        """The transition from the last written observation, and the next observation's newest frame.
+        `ended` is termination or truncation; a truncated step bootstraps from `next_frame`."""
+        i = self.written - 1
+        p = i % self.size
+        self.actions[p : p + 1] = action  # slices: on a GPU, fill kernels that do not sync (see _write_frame)
+        self.rewards[p : p + 1] = float(reward)
+        self.terminations[p : p + 1] = float(terminated)
+        self.ends[p : p + 1] = float(ended)
+        self.entropies[p : p + 1] = entropy
+        self.trans_slot_host[self.transitions % self.size] = i
+        self.transitions += 1
+        self._write_frame(next_frame)
+
+    def stacks(self, slots: torch.Tensor) -> torch.Tensor:
+        """The frame stacks [B, 4, H, W] of absolute slots [B] (on the buffer's storage), padded with the episode's
+        first frame, on the training device."""
+        offsets = torch.arange(FRAME_STACK - 1, -1, -1, device=self.storage)
+        idx = torch.maximum(slots[:, None] - offsets, self.first[slots % self.size][:, None]) % self.size
+        pinned = self.storage.type == "cpu" and self.device.type == "cuda"  # a host gather bound for a GPU
+        out = torch.empty((idx.numel(), *self.frames.shape[1:]), dtype=torch.uint8, device=self.storage, pin_memory=pinned)
+        torch.index_select(self.frames, 0, idx.view(-1), out=out)
+        return out.to(self.device, non_blocking=True).view(*idx.shape, *self.frames.shape[1:])
+
+    def gather(self, slots: torch.Tensor) -> Batch:
+        """Transitions at absolute slots [B] (host or storage) with their n-step returns, cut at the episode's end,
+        on the training device."""
+        slots = to_device(slots, self.storage)
+        window = (slots[:, None] + torch.arange(self.n_step, device=self.storage)) % self.size
+        ends = self.ends[window]
+        alive = torch.cat([torch.ones_like(ends[:, :1]), torch.cumprod(1 - ends, 1)[:, :-1]], 1)
+        returns = (alive * self.discount_powers[: self.n_step] * self.rewards[window]).sum(1)
+        steps = alive.sum(1).long()
+        terminated = self.terminations[(slots + steps - 1) % self.size]
+        discounts = self.discount_powers[steps] * (1 - terminated)
+        p = slots % self.size
+        values = (self.actions[p], returns, discounts, self.entropies[p])
+        actions, returns, discounts, entropies = (to_device(v, self.device) for v in values)
+        return Batch(self.stacks(slots), actions, returns, self.stacks(slots + steps), discounts, entropies)
+
+    def end_episode(self) -> None:
+        """End the episode being collected as a truncation, for a resumed run whose env restarts: its last
+        transition bootstraps from its real last frame and no n-step window runs into the next episode."""
+        if self.episode_first < self.written - 1:
+            self.ends[(self.written - 2) % self.size] = 1.0
+
+    def state_dict(self) -> dict:
+        """The written slots only."""
+        n = min(self.written, self.size)
+        tensors = {k: filled_part(getattr(self, k), n) for k in self.TENSORS} | {"trans_slot": filled_part(self.trans_slot_host, n)}
+        return {k: getattr(self, k) for k in self.COUNTERS} | tensors
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in self.COUNTERS:
+            setattr(self, k, state[k])
+        for k in self.TENSORS:
+            getattr(self, k)[: len(state[k])] = state[k]
+        self.trans_slot_host[: len(state["trans_slot"])] = state["trans_slot"].numpy()
+
+    def sample_slots(self, n: int) -> torch.Tensor:
+        """n absolute slots of sampleable transitions, uniform, on the host."""
+        k = torch.randint(self.lo, self.hi, (n,))
+        return torch.from_numpy(self.trans_slot_host)[k % self.size]
+
+    def sample(self, n: int) -> Batch:
+        return self.gather(self.sample_slots(n))
+
+    def sampleable_slots(self) -> np.ndarray:
+        """Absolute slots of every sampleable transition (for tests and inspection)."""
+        return self.trans_slot_host[np.arange(self.lo, self.hi) % self.size]
+
+
+def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr)
+    return torch.optim.Adam(params, lr=lr)
+
+
+def norm_config(args: Args, kind: NormKind) -> "NormConfig":
+    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+
+
+# The shared encoder, its target copy and its training are described in the module docstring (Layers, Encoder
+# updates). The encoder has no norm layer, so its train/eval flag does nothing and no step sets it; the norm
+# layers are in the actor and critic heads, whose mode every step sets.
+def critic_passes(
+    data: Batch,
+    encoder: Encoder,
+    encoder_target: Encoder,
+    actor: Actor,
+    qf: TwinCritic,
+    qf_target: TwinCritic,
+    alpha: torch.Tensor,
+    args: Args,
+) -> dict[str, torch.Tensor]:
+    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+    with torch.no_grad():
+        # Actor-II: the current policy's probabilities at s_{t+n}
+        set_mode(actor, args.actor_modes[1])
+        next_probs, next_log_probs, _ = policy(actor(encoder(data.next_obs)))
+        # Critic-III: soft target y = R + gamma^m (1 - terminated) sum_a pi(a|s') (Qbar_target(s', a) - alpha log pi(a|s')),
+        # s' = s_{t+m}, m <= n steps (data.discounts holds gamma^m (1 - terminated))
+        # The target encoder has no norm layer, so one pass over s_{t+n} and s_t is two passes' worth.
+        target_features = encoder_target(torch.cat([data.next_obs, data.obs]) if args.q_clip else data.next_obs)
+        set_mode(qf_target, args.critic_modes[2])
+        next_q = twin_reduce(qf_target(target_features[: len(data.obs)]), args.avg_q)
+        next_v = (next_probs * (next_q - alpha * next_log_probs)).sum(-1)
+        target = data.returns + data.discounts * next_v
+        if args.q_clip:
+            # Critic-III mode again, for the Q-clip anchor Qbar(s_t, a_t): the same target network. In T its
+            # running statistics move a second time, but Critic-III T never reads them.
+            set_mode(qf_target, args.critic_modes[2])
+            q_anchor = at_actions(qf_target(target_features[len(data.obs) :]), data.actions)
+    # Critic-II: both critics regress on the buffer's (s_t, a_t)
+    set_mode(qf, args.critic_modes[1])
+    q = at_actions(qf(encoder(data.obs)), data.actions)
+    if args.q_clip:
+        qf_loss = q_clip_loss(q, q_anchor, target, args.q_clip_c)
+    else:
+        qf_loss = (q - target).square().mean(1).sum()
+    qf_loss.backward(inputs=[*encoder.parameters(), *qf.parameters()])
+    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
+
+
+def update_critic(
+    data: Batch,
+    encoder: Encoder,
+    encoder_target: Encoder,
+    actor: Actor,
+    qf: TwinCritic,
+    qf_target: TwinCritic,
+    alpha: torch.Tensor,
+    q_optimizer: torch.optim.Optimizer,
+    args: Args,
+    passes=critic_passes,
+) -> dict[str, torch.Tensor]:
+    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
+    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
+    q_optimizer.zero_grad(set_to_none=True)
+    metrics = passes(data, encoder, encoder_target, actor, qf, qf_target, alpha, args)
+    q_optimizer.step()
+    return metrics
+
+
+def actor_passes(
+    data: Batch,
+    mix: Batch | None,
+    encoder: Encoder,
+    actor: Actor,
+    qf: TwinCritic,
+    log_alpha: torch.Tensor,
+    alpha: torch.Tensor,
+    target_entropy: float,
+    tune_alpha: bool,
+    args: Args,
+) -> dict[str, torch.Tensor]:
+    """The actor update's passes, its losses and their gradients: under --compile, one graph (see update_critic)."""
+    with torch.no_grad():
+        obs = data.obs if mix is None else torch.cat([data.obs, mix.obs])
+        features = encoder(obs)
+    # Actor-I: pi(.|s_t) on the shared encoder's (detached) features
+    set_mode(actor, args.actor_modes[0])
+    probs, log_probs, entropy = policy(actor(features[: len(data.obs)]))
+    with torch.no_grad():
+        # Critic-I: Q(s_t, .) for the expectation over pi. Its input is the state alone, and the states are
+        # the buffer's, the very distribution Critic-II trains on: the action mismatch that makes Critic-I T
+        # fail with continuous actions cannot arise, so T and E differ only by batch versus running
+        # statistics (the paper's appendix finds them alike on Pong, Alien and Freeway). buffer_x rows are
+        # more buffer states and only enlarge the statistics' batch. The policy gradient flows through
+        # pi's probabilities, never through Q, so this pass needs no gradient at all.
+        set_mode(qf, args.critic_modes[0])
+        q_pi = twin_reduce(qf(features)[:, : len(data.obs)], args.avg_q)
+        qf.critic_i_batch = features  # the whole Critic-I batch, for the Q bias of a T-mode Critic-I
+    actor_loss = (probs * (alpha * log_probs - q_pi)).sum(-1).mean()
+    metrics = {}
+    if args.entropy_penalty:
+        penalty = entropy_penalty(entropy, data.old_entropy, args.entropy_penalty_beta)
+        actor_loss = actor_loss + penalty
+        metrics["losses/entropy_penalty"] = penalty.detach()
+    # The paper's a_c vs a_b, per action: Critic-I's whole batch acts with pi's probabilities on its own rows
+    # and with the buffer's one-hot actions on the mixed-in rows; a_b is the buffer batch's one-hot actions.
+    # Like is compared with like: m is each batch's mean (one-hot) action, and m (1 - m) the variance of a
+    # one-hot action drawn with those probabilities, so a policy equal to the behaviour policy gives 0 for
+    # both (the variance of the probabilities themselves is not comparable with that of one-hot actions).
+    n_actions = probs.shape[-1]
+    rows = probs.detach() if mix is None else torch.cat([probs.detach(), F.one_hot(mix.actions, n_actions).float()])
+    m_c, m_b = rows.mean(0), F.one_hot(data.actions, n_actions).float().mean(0)
+    metrics |= {
+        "losses/actor_loss": actor_loss.detach(),
+        "losses/entropy": entropy.detach().mean(),
+        "diagnostics/a_mean_diff": torch.linalg.vector_norm(m_c - m_b),
+        "diagnostics/a_var_diff": torch.linalg.vector_norm(m_c * (1 - m_c) - m_b * (1 - m_b)),
+    }
+    if not tune_alpha:
+        actor_loss.backward(inputs=list(actor.parameters()))
+        return metrics
+    # the temperature loss reuses Actor-I's entropy: no second actor pass. The two losses share no parameter, so one
+    # backward of their sum gives each its own gradients.
+    alpha_loss = (log_alpha.exp() * (entropy.detach() - target_entropy)).mean()
+    (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
+    return metrics | {"losses/alpha_loss": alpha_loss.detach()}
+
+
+def update_actor(
+    data: Batch,
+    mix: Batch | None,
+    encoder: Encoder,
+    actor: Actor,
+    qf: TwinCritic,
+    log_alpha: torch.Tensor,
+    alpha: torch.Tensor,
+    actor_optimizer: torch.optim.Optimizer,
+    alpha_optimizer: torch.optim.Optimizer | None,
+    target_entropy: float,
+    args: Args,
+    passes=actor_passes,
+) -> dict[str, torch.Tensor]:
+    """One actor step (and temperature step), the optimizers eager around `passes` as in update_critic."""
+    actor_optimizer.zero_grad(set_to_none=True)
+    if alpha_optimizer is not None:
+        alpha_optimizer.zero_grad(set_to_none=True)
+    metrics = passes(data, mix, encoder, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
+    actor_optimizer.step()
+    if alpha_optimizer is not None:
+        alpha_optimizer.step()
+        alpha.copy_(log_alpha.detach().exp())
+    return metrics
+
+
+def compile_passes(passes, backend: str = "inductor"):
+    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
+    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
+    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
+    breaks do not depend on the backend.)"""
+    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
+    options = {"fallback_random": True} if backend == "inductor" else None
+    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
+
+
+@torch.no_grad()
+def evaluate(
+    encoder: Encoder, actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: "StopSignals | None" = None
+) -> dict[str, float]:
+    """Greedy full-game episodes with raw rewards, every network in E mode: their mean return. A stop signal ends the
+    evaluation at the next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
+    set_mode(actor, "E")
+    episode_returns = []
+    for _ in range(args.eval_episodes):
+        obs, _ = env.reset()
+        ret, done = 0.0, False
+        while not done:
+            action = actor(encoder(torch.as_tensor(obs, device=device)[None])).argmax(-1)
+            obs, reward, terminated, truncated, _ = env.step(int(action.item()))
+            ret += float(reward)
+            done = terminated or truncated
+        episode_returns.append(ret)
+        if stop is not None and stop.received:
+            break
+    return {"eval/episodic_return": float(np.mean(episode_returns))}
+
+
+@torch.no_grad()
+def estimate_soft_q_bias(
+    encoder: Encoder,
+    actor: Actor,
+    qf: TwinCritic,
+    env: gym.Env,
+    alpha: float,
+    step: int,
+    args: Args,
+    device: torch.device,
+    stop: "StopSignals | None" = None,
+) -> dict[str, float]:
+    """REDQ's Q bias of the soft critic at an evaluation (see soft_returns, soft_q_bias), against the soft return that
+    SD-SAC's critic learns. Its target R_t + gamma^n sum_a pi(a|s_{t+n}) (Qbar(s_{t+n}, a) - alpha log pi(a|s_{t+n}))
+    = R_t + gamma^n (E_pi Qbar(s_{t+n}, .) + alpha H(pi(.|s_{t+n}))), on episodes of the current policy, has the fixed
+    point Q(s_t, a_t) = E[sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1} gamma^(jn) alpha H(pi(.|s_{t+jn}))]: soft_returns
+    with the bonus alpha H(pi(.|s_k)) (exact, from pi's probabilities) added at every n-th state, none at s_t itself,
+    none past the episode's end (a window cut by a termination does not bootstrap; a truncation by ALE's frame cap,
+    which the target bootstraps, ends the return as REDQ's does). `env` is a training env: the learner's episodes (a
+    lost life ends one) and sign-clipped rewards, as the critic sees them; each estimate starts a new game.
+    Actions are sampled from pi in E, as in acting, with the current alpha (as theirs); Q is the mean of the twins
+    (REDQ's, whatever --avg-q) as Critic-I computes it (E: running statistics; T: the last Critic-I batch's). The
+    env's reset and the action draws are seeded from (--seed, step): the estimate draws no training random number,
+    and a resumed run (which repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs.
+    {} while Critic-I is T and has not run yet; a stop signal ends it at the next episode's end (the evaluation is
+    then discarded)."""
+    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
+        return {}
+    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
+    generator = torch.Generator(device).manual_seed(noise_seed)
+    set_mode(actor, "E")
+    env.set_wrapper_attr("game_over", True)  # EpisodicLife's reset then restarts the game, not the last one's next life
+    all_features, all_actions, all_g, n = [], [], [], 0
+    while n < SOFT_Q_BIAS_STATES:
+        obs, _ = env.reset(seed=env_seed if n == 0 else None)
+        rewards, entropies, done = [], [], False
+        while not done:
+            features = encoder(torch.as_tensor(obs, device=device)[None])
+            probs, _, entropy = policy(actor(features))
+            action = torch.multinomial(probs, 1, generator=generator)[:, 0]
+            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
+                all_features.append(features)
+                all_actions.append(action)
+            obs, reward, terminated, truncated, _ = env.step(int(action.item()))
+            rewards.append(float(reward))
+            entropies.append(entropy)
+            done = terminated or truncated
+        bonuses = (alpha * torch.cat(entropies)).cpu().numpy()
+        all_g.append(soft_returns(rewards, bonuses, args.gamma, args.n_step)[:SOFT_Q_BIAS_CUTOFF])
+        n += len(all_g[-1])
+        if stop is not None and stop.received:
+            return {}
+    q = qf.critic_i_q(torch.cat(all_features), torch.cat(all_actions), args.critic_modes[0]).mean(0)
+    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
+
+
+def main(args: Args) -> dict:
+    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
+    show_warnings_once()
+    args, ckpt = resume_args(args)
+    check_args(args)
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        print(
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            file=sys.stderr,
+        )
+    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
+    run_name = os.path.basename(run_dir)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
+    if not ckpt:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+
+    env = make_env(args.env_id, args.seed, True, args.max_episode_frames)
+    # the evaluation env is seeded seed + 10_000, apart from training's, where the SD-SAC authors seed theirs with the
+    # run's seed (test_envs.seed(seed)). Kept: another seed would change every archived evaluation
+    eval_env = make_env(
+        args.env_id,
+        args.seed + 10_000,
+        False,
+        args.max_episode_frames,
+        os.path.join(run_dir, "videos") if args.capture_video else None,
+        args.eval_episodes,
+    )
+    eval_env.reset(seed=args.seed + 10_000)
+    # the Q-bias estimate's episodes: the learner's (a training env), reseeded at each evaluation
+    bias_env = make_env(args.env_id, args.seed + 20_000, True, args.max_episode_frames)
+    obs_shape, n_actions = env.observation_space.shape, int(env.action_space.n)
+
+    encoder = Encoder(obs_shape).to(device)
+    actor = Actor(encoder.out_dim, n_actions, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
+    qf = TwinCritic(encoder.out_dim, n_actions, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
+    encoder_target, qf_target = copy.deepcopy(encoder), copy.deepcopy(qf)
+    encoder_target.requires_grad_(False)
+    qf_target.requires_grad_(False)
+    q_optimizer = make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr)
+    actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
+    target_entropy = args.target_entropy_ratio * math.log(n_actions)
+    log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
+    alpha = log_alpha.detach().exp()
+    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr) if args.autotune else None
+    storage = buffer_device(args.buffer_size * math.prod(obs_shape[1:]), device)  # the buffer on the GPU when it fits there
+    rb = ReplayBuffer(args.buffer_size, obs_shape[1:], args.n_step, args.gamma, device, storage)
+
+    # the update steps: eager, or under --compile each step's passes, losses and gradients as one graph
+    critic_step_passes, actor_step_passes = critic_passes, actor_passes
+    if args.compile:
+        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
+
+    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
+        return update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, args, critic_step_passes)
+
+    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
+        return update_actor(
+            data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, args, actor_step_passes
+        )
+
+    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
+    next_log = args.learning_starts
+    metrics: dict[str, torch.Tensor] = {}
+    uniform_entropy = math.log(n_actions)
+    objects = {"encoder": encoder, "actor": actor, "qf": qf, "encoder_target": encoder_target, "qf_target": qf_target}
+    objects |= {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "log_alpha": log_alpha, "alpha": alpha}
+    objects |= ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {}) | ({"buffer": rb} if args.checkpoint_buffer else {})
+    start_step, eval_due = 0, False
+    if ckpt:
+        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
+        start_step, summary, metrics, next_log = ckpt["step"], loop["summary"], loop["metrics"], loop["next_log"]
+        start_time, update_start, eval_time = restore_clock(loop["clock"])
+        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
+        rb.end_episode()
+        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
+    else:
+        obs, _ = env.reset(seed=args.seed)
+    rb.start(obs[-1])
+    progress = Progress(args.total_timesteps, start_step)
+    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
+    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
+    progress.write(
+        f"replay buffer: {args.buffer_size} slots x {rb.nbytes / args.buffer_size:.0f} bytes per stored transition = "
+        f"{rb.nbytes / 2**20:.0f} MiB on {rb.storage} (each frame stored once as uint8; obs and next_obs stacks would take "
+        f"{2 * math.prod(obs_shape)} bytes)"
+    )
+
+    def checkpoint() -> str:
+        clock = clock_state(start_time, update_start, eval_time)
+        loop = {"summary": summary, "metrics": metrics, "next_log": next_log, "clock": clock, "eval_due": eval_due}
+        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
+
+    def evaluation() -> bool:
+        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
+        and the resumed run evaluates again)."""
+        nonlocal eval_time
+        t = time.time()
+        result = evaluate(encoder, actor, eval_env, args, device, stop)
+        if not stop.received:
+            result |= estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha.item(), summary["steps"], args, device, stop)
+        eval_time += (time.time() - t) if update_start else 0.0
+        if stop.received:
+            return False
+        for k, v in result.items():
+            writer.add_scalar(k, v, summary["steps"] - 1)
+        ret = result["eval/episodic_return"]
+        summary["final_eval_return"] = ret
+        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
+        progress.write(
+            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
+        )
+        return True
+
+    stop = StopSignals()
+    try:
+        if eval_due:
+            eval_due = not evaluation()
+        for global_step in range(start_step, args.total_timesteps):
+            # ALGO LOGIC: put action logic here (acting never updates running statistics)
+            if global_step < args.learning_starts:
+                # the entropy recorded for the entropy penalty is that of the policy that acted: uniform here
+                action, entropy = env.action_space.sample(), uniform_entropy
+            else:
+                set_mode(actor, "E")
+                with torch.no_grad():
+                    logits = actor(encoder(torch.as_tensor(obs, device=device)[None]))[0]
+                    action_t = torch.distributions.Categorical(logits=logits).sample()
+                    entropy = policy(logits)[2]
+                action = int(action_t.item())
+
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            if "episode" in info:
+                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
+                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
+                progress.last_return = float(info["episode"]["r"])
+            # a lost life is a termination for the learner (episodic life); a truncated step keeps its
+            # real next frame and bootstraps through it
+            rb.add(action, reward, terminated, terminated or truncated, entropy, next_obs[-1])
+            if terminated or truncated:
+                obs, _ = env.reset()
+                rb.start(obs[-1])
+            else:
+                obs = next_obs
+
+            # ALGO LOGIC: training
+            if global_step >= args.learning_starts and (global_step - args.learning_starts) % args.update_frequency == 0:
+                if update_start is None:
+                    update_start = time.time()
+                data = rb.sample(args.batch_size)
+                metrics |= critic_step(data)  # update_critic
+                mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                metrics |= actor_step(data, mix)  # update_actor
+                update_target(encoder, encoder_target, args.tau, args.target_norm_stats)
+                update_target(qf, qf_target, args.tau, args.target_norm_stats)
+                summary["updates"] += 1
+
+                if global_step >= next_log or global_step + args.update_frequency >= args.total_timesteps:  # and the last update
+                    next_log = global_step + args.log_freq
+                    values = {k: v.item() for k, v in metrics.items()} | {"losses/alpha": alpha.item()}
+                    for k, v in values.items():
+                        writer.add_scalar(k, v, global_step)
+                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
+                    if not all(math.isfinite(v) for v in values.values()):
+                        summary["steps"] = global_step + 1
+                        summary["status"] = "diverged"
+                        print(f"diverged at step {global_step + 1}: a loss or Q value is not finite", file=sys.stderr)
+                        break
+
+            summary["steps"] = global_step + 1
+            progress.step(summary["steps"])
+            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
+                eval_due = not evaluation()
+            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
+            stopping = stop.received  # read once: a signal arriving now is handled after the next step
+            if stopping or due:
+                path = checkpoint()
+            if stopping:
+                summary["status"] = "interrupted"
+                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
+                break
+        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
+            if args.checkpoint_freq or eval_due:
+                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
+            if summary["status"] == "running":
+                summary["status"] = "interrupted" if eval_due else "completed"
+    except KeyboardInterrupt:
+        summary["status"] = "interrupted"
+    finally:
+        stop.restore()
+        now = time.time()
+        summary["wall_time_s"] = now - start_time
+        # gradient steps per second once updates run (each comes with --update-frequency environment steps)
+        update_time = now - update_start - eval_time if update_start else 0.0
+        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=2)
+        if args.save_model:
+            torch.save(
+                {
+                    "encoder": encoder.state_dict(),
+                    "actor": actor.state_dict(),
+                    "qf": qf.state_dict(),
+                    "encoder_target": encoder_target.state_dict(),
+                    "qf_target": qf_target.state_dict(),
+                    "log_alpha": log_alpha.detach(),
+                },
+                os.path.join(run_dir, "model.pt"),
+            )
+        env.close()
+        eval_env.close()
+        bias_env.close()
+        writer.close()
+    summary["run_dir"] = run_dir
+    return summary
+
+
 class ConfigError(ValueError):
     """A bad command-line value; its message is one sentence for the user."""
 
@@ -301,73 +1115,11 @@ def check_args(args: Args) -> None:
         raise ConfigError(f"{args.env_id} is not an Atari (ale-py) environment; this script needs pixel observations, e.g. ALE/Pong-v5.")
 
 
-class EpisodicLife(gym.Wrapper):
-    """DQN's episodic life, for training only: a lost life ends the learner's episode (a termination), and
-    reset() then goes on with the same game by one no-op step instead of restarting it."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.lives, self.game_over = 0, True
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.game_over = terminated or truncated
-        life_lost = 0 < info["lives"] < self.lives
-        self.lives = info["lives"]
-        return obs, reward, terminated or life_lost, truncated, info
-
-    def reset(self, **kwargs):
-        if self.game_over:
-            obs, info = self.env.reset(**kwargs)
-        else:
-            obs, _, terminated, truncated, info = self.env.step(0)  # action 0 is NOOP in every ALE game
-            if terminated or truncated:
-                obs, info = self.env.reset(**kwargs)
-        self.lives, self.game_over = info["lives"], False
-        return obs, info
+def package_versions() -> dict[str, str]:
+    return {name: version(name) for name in ("torch", "gymnasium", "ale-py", "numpy", "tyro", "tensorboard")}
 
 
-class FireReset(gym.Wrapper):
-    """Press FIRE after every reset, as both references do (the SD-SAC authors' FireResetEnv, CleanRL's via
-    SB3): Breakout and games like it stand still until FIRE is pressed, and a greedy policy that never picks
-    FIRE would stall a whole evaluation game until ALE's frame cap. Wrapping EpisodicLife, it follows every
-    lost life in training; in evaluation a game's start (as theirs). Only games with FIRE get it."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.fire = env.unwrapped.get_action_meanings().index("FIRE")
-
-    def reset(self, **kwargs):
-        self.env.reset(**kwargs)
-        obs, _, terminated, truncated, info = self.env.step(self.fire)
-        if terminated or truncated:  # FIRE itself ended the episode (a lost life): begin the next one
-            obs, info = self.env.reset()
-        return obs, info
-
-
-def make_env(env_id: str, seed: int, train: bool, max_frames: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
-    """The standard Atari preprocessing. Training adds episodic life and sign-clipped rewards; evaluation
-    plays full games with raw rewards. The episode statistics are those of full games and raw rewards."""
-    env = gym.make(
-        env_id,
-        frameskip=1,
-        repeat_action_probability=0.0,
-        max_num_frames_per_episode=max_frames,
-        render_mode="rgb_array" if video_dir else None,
-    )
-    if video_dir:
-        # episode 0 is the seeding reset in main(); evaluation k's first episode is then 1 + k * video_every
-        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep > 0 and (ep - 1) % video_every == 0)
-    env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
-    env = gym.wrappers.RecordEpisodeStatistics(env)
-    if train:
-        env = EpisodicLife(env)
-        env = gym.wrappers.TransformReward(env, lambda r: float(np.sign(r)))
-    if "FIRE" in env.unwrapped.get_action_meanings():
-        env = FireReset(env)
-    env = gym.wrappers.FrameStackObservation(env, FRAME_STACK)
-    env.action_space.seed(seed)
-    return env
+# ---- everything below is pasted verbatim in every script ----
 
 
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
@@ -972,755 +1724,6 @@ class Progress:
 
 
 # ---- end of pasted block: run setup and console ----
-
-
-class Encoder(nn.Module):
-    """The Nature-DQN convolutions (Mnih et al., 2015): uint8 frames [B, 4, H, W] -> features [B, 3136]."""
-
-    def __init__(self, obs_shape: tuple[int, ...]):
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Conv2d(obs_shape[0], 32, kernel_size=8, stride=4),
-            nn.ReLU(),
-            nn.Conv2d(32, 64, kernel_size=4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(64, 64, kernel_size=3, stride=1),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
-        with torch.no_grad():
-            self.out_dim = self.net(torch.zeros(1, *obs_shape)).shape[1]
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs.float() / 255.0)  # the authors' code feeds raw 0-255 pixels (module docstring)
-
-
-class Actor(nn.Module):
-    """Categorical policy head on the encoder's features: [B, F] -> logits [B, |A|]."""
-
-    def __init__(self, feature_dim: int, n_actions: int, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        self.net = MLP(feature_dim, hidden, n_actions, norm)
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.net(features)[0]
-
-
-class TwinCritic(nn.Module):
-    """Q1 and Q2 heads as one ensemble of two MLPs on the encoder's features: [B, F] -> [2, B, |A|]."""
-
-    def __init__(self, feature_dim: int, n_actions: int, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        self.net = MLP(feature_dim, hidden, n_actions, norm, members=2)
-        self.critic_i_batch: torch.Tensor | None = None  # the last Critic-I pass's input (features), for the Q bias
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.net(features)
-
-    def critic_i_q(self, features: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
-        if letter == "T":
-            q = self.net.with_batch_stats(features, self.critic_i_batch)
-        else:
-            set_mode(self, "E")
-            q = self.net(features)
-        return at_actions(q, actions)
-
-
-def policy(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Action probabilities, their logs, and the entropy of pi(.|s)."""
-    log_probs = F.log_softmax(logits, dim=-1)
-    probs = log_probs.exp()
-    return probs, log_probs, -(probs * log_probs).sum(-1)
-
-
-def at_actions(q: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """Q of each member at the given actions: [E, B, |A|], [B] -> [E, B]."""
-    return q.gather(2, actions.view(1, -1, 1).expand(len(q), -1, 1)).squeeze(2)
-
-
-def twin_reduce(q: torch.Tensor, avg_q: bool) -> torch.Tensor:
-    """SD-SAC's double average Q (the mean of the two critics), or discrete SAC's min."""
-    return q.mean(0) if avg_q else q.min(0).values
-
-
-def q_clip_loss(q: torch.Tensor, q_anchor: torch.Tensor, target: torch.Tensor, c: float) -> torch.Tensor:
-    """SD-SAC's Q-clip, per critic k: max(MSE(Q_k, y), MSE(Qbar_k + clip(Q_k - Qbar_k, -c, c), y)),
-    summed over k. Qbar_k is the target critic k at the buffer's (s_t, a_t) and the max is taken between
-    the two batch means, as in the authors' code. q, q_anchor: [2, B]; target: [B]."""
-    clipped = q_anchor + (q - q_anchor).clamp(-c, c)
-    plain_mse = (q - target).square().mean(1)
-    clipped_mse = (clipped - target).square().mean(1)
-    return torch.maximum(plain_mse, clipped_mse).sum()
-
-
-def entropy_penalty(entropy: torch.Tensor, old_entropy: torch.Tensor, beta: float) -> torch.Tensor:
-    """SD-SAC's entropy penalty: beta * mean((H(pi(.|s_t)) - H_old(s_t))^2)."""
-    return beta * (entropy - old_entropy).square().mean()
-
-
-class Batch(NamedTuple):
-    obs: torch.Tensor  # uint8 [B, 4, H, W], s_t
-    actions: torch.Tensor  # int64 [B]
-    returns: torch.Tensor  # sum_{k<m} gamma^k r_{t+k}, with m <= n cut at the episode's end
-    next_obs: torch.Tensor  # uint8 [B, 4, H, W], s_{t+m}
-    discounts: torch.Tensor  # gamma^m, or 0 when the window ends in a termination
-    old_entropy: torch.Tensor  # the acting policy's entropy at s_t, recorded at collection time
-
-
-GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
-
-
-def buffer_device(nbytes: int, device: torch.device, mem_get_info=None) -> torch.device:
-    """Where a replay buffer's `nbytes` of frames live: on the training device when it is a GPU with GPU_BUFFER_SHARE
-    of its free memory to spare for them (batches are then gathered there), else in host memory (batches are gathered
-    there and copied over). `mem_get_info` stands in for torch.cuda.mem_get_info in tests."""
-    if device.type != "cuda":
-        return torch.device("cpu")
-    free, _ = (mem_get_info or torch.cuda.mem_get_info)(device)
-    return device if nbytes <= GPU_BUFFER_SHARE * free else torch.device("cpu")
-
-
-def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
-    """x on `device` without making the host wait: from host memory to a GPU through pinned (page-locked) memory and a
-    non-blocking copy; a tensor already on `device` as it is."""
-    if x.device.type != "cpu" or device.type == "cpu":
-        return x.to(device)
-    staged = torch.empty(x.shape, dtype=x.dtype, pin_memory=device.type == "cuda")
-    return staged.copy_(x).to(device, non_blocking=True)
-
-
-class ReplayBuffer:
-    """A ring of frames, each frame stored once (uint8); frame stacks and n-step returns are rebuilt by
-    index and never cross an episode's boundary.
-
-    Slot p holds the newest frame of one observation and, when an action was taken there, the transition
-    from it. An episode of T steps takes T + 1 slots: its last slot is the final observation, kept so that a
-    truncated episode bootstraps from its real last state; it is never sampled as a transition. Stacks at
-    an episode's start repeat its first frame, as FrameStackObservation pads. Slots are counted absolutely
-    (they never wrap); transition k lives at slot trans_slot[k % size], and the sampleable transitions are a
-    contiguous range of k tracked on the host, so sampling needs no device sync and no rejection.
-
-    Every tensor lives on `storage` (the training GPU when it holds them, see buffer_device; else host memory) and
-    batches go to `device`. k is drawn on the host (torch's CPU generator, so the batches do not depend on where the
-    buffer lives), its slots are one copy to `storage`, and the index arithmetic and the gather run there; from host
-    memory to a GPU, the frames are gathered into pinned memory and every copy is non-blocking.
-    """
-
-    TENSORS = ("frames", "first", "actions", "rewards", "terminations", "ends", "entropies")  # what a checkpoint saves (and trans_slot)
-    COUNTERS = ("written", "episode_first", "transitions", "lo", "hi")
-
-    def __init__(
-        self, size: int, frame_shape: tuple[int, ...], n_step: int, gamma: float, device: torch.device, storage: torch.device | None = None
-    ):
-        self.size, self.n_step, self.device = size, n_step, device
-        self.storage = storage = device if storage is None else storage
-        self.frames = torch.zeros(size, *frame_shape, dtype=torch.uint8, device=storage)
-        self.first = torch.zeros(size, dtype=torch.int64, device=storage)  # absolute slot of the episode's first frame
-        self.actions = torch.zeros(size, dtype=torch.int64, device=storage)
-        self.rewards = torch.zeros(size, device=storage)
-        self.terminations = torch.zeros(size, device=storage)
-        self.ends = torch.zeros(size, device=storage)  # 1 where the transition ends its episode (termination or truncation)
-        self.entropies = torch.zeros(size, device=storage)
-        self.trans_slot_host = np.zeros(size, dtype=np.int64)  # absolute slot of transition k, at k % size
-        self.discount_powers = gamma ** torch.arange(n_step + 1, device=storage, dtype=torch.float32)
-        self.written = 0  # absolute slots written
-        self.episode_first = 0
-        self.transitions, self.lo, self.hi = 0, 0, 0  # transitions stored; sampleable ones are [lo, hi)
-
-    @property
-    def nbytes(self) -> int:
-        return sum(getattr(self, k).nbytes for k in self.TENSORS) + self.trans_slot_host.nbytes
-
-    def __len__(self) -> int:
-        return self.hi - self.lo
-
-    def _write_frame(self, frame: np.ndarray) -> None:
-        p = self.written % self.size
-        # on a GPU, neither waits for it: a non-blocking copy (the driver stages the frame) and a fill kernel (x[p] = v
-        # copies a CPU scalar and syncs in recent torch, pytorch#186482; x[p : p + 1] = v is a fill)
-        self.frames[p].copy_(torch.as_tensor(frame), non_blocking=True)
-        self.first[p : p + 1] = self.episode_first
-        self.written += 1
-        self._advance()
-
-    def _advance(self) -> None:
-        """A transition is sampleable once its stack's oldest frame is live and its n-step window written."""
-        while self.lo < self.transitions and self.trans_slot_host[self.lo % self.size] < self.written - self.size + FRAME_STACK - 1:
-            self.lo += 1
-        while self.hi < self.transitions and self.trans_slot_host[self.hi % self.size] <= self.written - 1 - self.n_step:
-            self.hi += 1
-        self.hi = max(self.hi, self.lo)
-
-    def start(self, frame: np.ndarray) -> None:
-        """The first observation's newest frame of a new episode."""
-        self.episode_first = self.written
-        self._write_frame(frame)
-
-    def add(self, action: int, reward: float, terminated: bool, ended: bool, entropy: torch.Tensor | float, next_frame: np.ndarray) -> None:
-        """The transition from the last written observation, and the next observation's newest frame.
-        `ended` is termination or truncation; a truncated step bootstraps from `next_frame`."""
-        i = self.written - 1
-        p = i % self.size
-        self.actions[p : p + 1] = action  # slices: on a GPU, fill kernels that do not sync (see _write_frame)
-        self.rewards[p : p + 1] = float(reward)
-        self.terminations[p : p + 1] = float(terminated)
-        self.ends[p : p + 1] = float(ended)
-        self.entropies[p : p + 1] = entropy
-        self.trans_slot_host[self.transitions % self.size] = i
-        self.transitions += 1
-        self._write_frame(next_frame)
-
-    def stacks(self, slots: torch.Tensor) -> torch.Tensor:
-        """The frame stacks [B, 4, H, W] of absolute slots [B] (on the buffer's storage), padded with the episode's
-        first frame, on the training device."""
-        offsets = torch.arange(FRAME_STACK - 1, -1, -1, device=self.storage)
-        idx = torch.maximum(slots[:, None] - offsets, self.first[slots % self.size][:, None]) % self.size
-        pinned = self.storage.type == "cpu" and self.device.type == "cuda"  # a host gather bound for a GPU
-        out = torch.empty((idx.numel(), *self.frames.shape[1:]), dtype=torch.uint8, device=self.storage, pin_memory=pinned)
-        torch.index_select(self.frames, 0, idx.view(-1), out=out)
-        return out.to(self.device, non_blocking=True).view(*idx.shape, *self.frames.shape[1:])
-
-    def gather(self, slots: torch.Tensor) -> Batch:
-        """Transitions at absolute slots [B] (host or storage) with their n-step returns, cut at the episode's end,
-        on the training device."""
-        slots = to_device(slots, self.storage)
-        window = (slots[:, None] + torch.arange(self.n_step, device=self.storage)) % self.size
-        ends = self.ends[window]
-        alive = torch.cat([torch.ones_like(ends[:, :1]), torch.cumprod(1 - ends, 1)[:, :-1]], 1)
-        returns = (alive * self.discount_powers[: self.n_step] * self.rewards[window]).sum(1)
-        steps = alive.sum(1).long()
-        terminated = self.terminations[(slots + steps - 1) % self.size]
-        discounts = self.discount_powers[steps] * (1 - terminated)
-        p = slots % self.size
-        values = (self.actions[p], returns, discounts, self.entropies[p])
-        actions, returns, discounts, entropies = (to_device(v, self.device) for v in values)
-        return Batch(self.stacks(slots), actions, returns, self.stacks(slots + steps), discounts, entropies)
-
-    def end_episode(self) -> None:
-        """End the episode being collected as a truncation, for a resumed run whose env restarts: its last
-        transition bootstraps from its real last frame and no n-step window runs into the next episode."""
-        if self.episode_first < self.written - 1:
-            self.ends[(self.written - 2) % self.size] = 1.0
-
-    def state_dict(self) -> dict:
-        """The written slots only."""
-        n = min(self.written, self.size)
-        tensors = {k: filled_part(getattr(self, k), n) for k in self.TENSORS} | {"trans_slot": filled_part(self.trans_slot_host, n)}
-        return {k: getattr(self, k) for k in self.COUNTERS} | tensors
-
-    def load_state_dict(self, state: dict) -> None:
-        for k in self.COUNTERS:
-            setattr(self, k, state[k])
-        for k in self.TENSORS:
-            getattr(self, k)[: len(state[k])] = state[k]
-        self.trans_slot_host[: len(state["trans_slot"])] = state["trans_slot"].numpy()
-
-    def sample_slots(self, n: int) -> torch.Tensor:
-        """n absolute slots of sampleable transitions, uniform, on the host."""
-        k = torch.randint(self.lo, self.hi, (n,))
-        return torch.from_numpy(self.trans_slot_host)[k % self.size]
-
-    def sample(self, n: int) -> Batch:
-        return self.gather(self.sample_slots(n))
-
-    def sampleable_slots(self) -> np.ndarray:
-        """Absolute slots of every sampleable transition (for tests and inspection)."""
-        return self.trans_slot_host[np.arange(self.lo, self.hi) % self.size]
-
-
-def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
-    if args.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=lr)
-    return torch.optim.Adam(params, lr=lr)
-
-
-# The shared encoder, its target copy and its training are described in the module docstring (Layers, Encoder
-# updates). The encoder has no norm layer, so its train/eval flag does nothing and no step sets it; the norm
-# layers are in the actor and critic heads, whose mode every step sets.
-def critic_passes(
-    data: Batch,
-    encoder: Encoder,
-    encoder_target: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    qf_target: TwinCritic,
-    alpha: torch.Tensor,
-    args: Args,
-) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
-    with torch.no_grad():
-        # Actor-II: the current policy's probabilities at s_{t+n}
-        set_mode(actor, args.actor_modes[1])
-        next_probs, next_log_probs, _ = policy(actor(encoder(data.next_obs)))
-        # Critic-III: soft target y = R + gamma^m (1 - terminated) sum_a pi(a|s') (Qbar_target(s', a) - alpha log pi(a|s')),
-        # s' = s_{t+m}, m <= n steps (data.discounts holds gamma^m (1 - terminated))
-        # The target encoder has no norm layer, so one pass over s_{t+n} and s_t is two passes' worth.
-        target_features = encoder_target(torch.cat([data.next_obs, data.obs]) if args.q_clip else data.next_obs)
-        set_mode(qf_target, args.critic_modes[2])
-        next_q = twin_reduce(qf_target(target_features[: len(data.obs)]), args.avg_q)
-        next_v = (next_probs * (next_q - alpha * next_log_probs)).sum(-1)
-        target = data.returns + data.discounts * next_v
-        if args.q_clip:
-            # Critic-III mode again, for the Q-clip anchor Qbar(s_t, a_t): the same target network. In T its
-            # running statistics move a second time, but Critic-III T never reads them.
-            set_mode(qf_target, args.critic_modes[2])
-            q_anchor = at_actions(qf_target(target_features[len(data.obs) :]), data.actions)
-    # Critic-II: both critics regress on the buffer's (s_t, a_t)
-    set_mode(qf, args.critic_modes[1])
-    q = at_actions(qf(encoder(data.obs)), data.actions)
-    if args.q_clip:
-        qf_loss = q_clip_loss(q, q_anchor, target, args.q_clip_c)
-    else:
-        qf_loss = (q - target).square().mean(1).sum()
-    qf_loss.backward(inputs=[*encoder.parameters(), *qf.parameters()])
-    return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
-
-
-def update_critic(
-    data: Batch,
-    encoder: Encoder,
-    encoder_target: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    qf_target: TwinCritic,
-    alpha: torch.Tensor,
-    q_optimizer: torch.optim.Optimizer,
-    args: Args,
-    passes=critic_passes,
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, encoder, encoder_target, actor, qf, qf_target, alpha, args)
-    q_optimizer.step()
-    return metrics
-
-
-def actor_passes(
-    data: Batch,
-    mix: Batch | None,
-    encoder: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    target_entropy: float,
-    tune_alpha: bool,
-    args: Args,
-) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its losses and their gradients: under --compile, one graph (see update_critic)."""
-    with torch.no_grad():
-        obs = data.obs if mix is None else torch.cat([data.obs, mix.obs])
-        features = encoder(obs)
-    # Actor-I: pi(.|s_t) on the shared encoder's (detached) features
-    set_mode(actor, args.actor_modes[0])
-    probs, log_probs, entropy = policy(actor(features[: len(data.obs)]))
-    with torch.no_grad():
-        # Critic-I: Q(s_t, .) for the expectation over pi. Its input is the state alone, and the states are
-        # the buffer's, the very distribution Critic-II trains on: the action mismatch that makes Critic-I T
-        # fail with continuous actions cannot arise, so T and E differ only by batch versus running
-        # statistics (the paper's appendix finds them alike on Pong, Alien and Freeway). buffer_x rows are
-        # more buffer states and only enlarge the statistics' batch. The policy gradient flows through
-        # pi's probabilities, never through Q, so this pass needs no gradient at all.
-        set_mode(qf, args.critic_modes[0])
-        q_pi = twin_reduce(qf(features)[:, : len(data.obs)], args.avg_q)
-        qf.critic_i_batch = features  # the whole Critic-I batch, for the Q bias of a T-mode Critic-I
-    actor_loss = (probs * (alpha * log_probs - q_pi)).sum(-1).mean()
-    metrics = {}
-    if args.entropy_penalty:
-        penalty = entropy_penalty(entropy, data.old_entropy, args.entropy_penalty_beta)
-        actor_loss = actor_loss + penalty
-        metrics["losses/entropy_penalty"] = penalty.detach()
-    # The paper's a_c vs a_b, per action: Critic-I's whole batch acts with pi's probabilities on its own rows
-    # and with the buffer's one-hot actions on the mixed-in rows; a_b is the buffer batch's one-hot actions.
-    # Like is compared with like: m is each batch's mean (one-hot) action, and m (1 - m) the variance of a
-    # one-hot action drawn with those probabilities, so a policy equal to the behaviour policy gives 0 for
-    # both (the variance of the probabilities themselves is not comparable with that of one-hot actions).
-    n_actions = probs.shape[-1]
-    rows = probs.detach() if mix is None else torch.cat([probs.detach(), F.one_hot(mix.actions, n_actions).float()])
-    m_c, m_b = rows.mean(0), F.one_hot(data.actions, n_actions).float().mean(0)
-    metrics |= {
-        "losses/actor_loss": actor_loss.detach(),
-        "losses/entropy": entropy.detach().mean(),
-        "diagnostics/a_mean_diff": torch.linalg.vector_norm(m_c - m_b),
-        "diagnostics/a_var_diff": torch.linalg.vector_norm(m_c * (1 - m_c) - m_b * (1 - m_b)),
-    }
-    if not tune_alpha:
-        actor_loss.backward(inputs=list(actor.parameters()))
-        return metrics
-    # the temperature loss reuses Actor-I's entropy: no second actor pass. The two losses share no parameter, so one
-    # backward of their sum gives each its own gradients.
-    alpha_loss = (log_alpha.exp() * (entropy.detach() - target_entropy)).mean()
-    (actor_loss + alpha_loss).backward(inputs=[*actor.parameters(), log_alpha])
-    return metrics | {"losses/alpha_loss": alpha_loss.detach()}
-
-
-def update_actor(
-    data: Batch,
-    mix: Batch | None,
-    encoder: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    actor_optimizer: torch.optim.Optimizer,
-    alpha_optimizer: torch.optim.Optimizer | None,
-    target_entropy: float,
-    args: Args,
-    passes=actor_passes,
-) -> dict[str, torch.Tensor]:
-    """One actor step (and temperature step), the optimizers eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    if alpha_optimizer is not None:
-        alpha_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, encoder, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
-    actor_optimizer.step()
-    if alpha_optimizer is not None:
-        alpha_optimizer.step()
-        alpha.copy_(log_alpha.detach().exp())
-    return metrics
-
-
-@torch.no_grad()
-def evaluate(
-    encoder: Encoder, actor: Actor, env: gym.Env, args: Args, device: torch.device, stop: StopSignals | None = None
-) -> dict[str, float]:
-    """Greedy full-game episodes with raw rewards, every network in E mode: their mean return. A stop signal ends the
-    evaluation at the next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
-    set_mode(actor, "E")
-    episode_returns = []
-    for _ in range(args.eval_episodes):
-        obs, _ = env.reset()
-        ret, done = 0.0, False
-        while not done:
-            action = actor(encoder(torch.as_tensor(obs, device=device)[None])).argmax(-1)
-            obs, reward, terminated, truncated, _ = env.step(int(action.item()))
-            ret += float(reward)
-            done = terminated or truncated
-        episode_returns.append(ret)
-        if stop is not None and stop.received:
-            break
-    return {"eval/episodic_return": float(np.mean(episode_returns))}
-
-
-@torch.no_grad()
-def estimate_soft_q_bias(
-    encoder: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    env: gym.Env,
-    alpha: float,
-    step: int,
-    args: Args,
-    device: torch.device,
-    stop: StopSignals | None = None,
-) -> dict[str, float]:
-    """REDQ's Q bias of the soft critic at an evaluation (see soft_returns, soft_q_bias), against the soft return that
-    SD-SAC's critic learns. Its target R_t + gamma^n sum_a pi(a|s_{t+n}) (Qbar(s_{t+n}, a) - alpha log pi(a|s_{t+n}))
-    = R_t + gamma^n (E_pi Qbar(s_{t+n}, .) + alpha H(pi(.|s_{t+n}))), on episodes of the current policy, has the fixed
-    point Q(s_t, a_t) = E[sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1} gamma^(jn) alpha H(pi(.|s_{t+jn}))]: soft_returns
-    with the bonus alpha H(pi(.|s_k)) (exact, from pi's probabilities) added at every n-th state, none at s_t itself,
-    none past the episode's end (a window cut by a termination does not bootstrap; a truncation by ALE's frame cap,
-    which the target bootstraps, ends the return as REDQ's does). `env` is a training env: the learner's episodes (a
-    lost life ends one) and sign-clipped rewards, as the critic sees them; each estimate starts a new game.
-    Actions are sampled from pi in E, as in acting, with the current alpha (as theirs); Q is the mean of the twins
-    (REDQ's, whatever --avg-q) as Critic-I computes it (E: running statistics; T: the last Critic-I batch's). The
-    env's reset and the action draws are seeded from (--seed, step): the estimate draws no training random number,
-    and a resumed run (which repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs.
-    {} while Critic-I is T and has not run yet; a stop signal ends it at the next episode's end (the evaluation is
-    then discarded)."""
-    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
-        return {}
-    env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
-    generator = torch.Generator(device).manual_seed(noise_seed)
-    set_mode(actor, "E")
-    env.set_wrapper_attr("game_over", True)  # EpisodicLife's reset then restarts the game, not the last one's next life
-    all_features, all_actions, all_g, n = [], [], [], 0
-    while n < SOFT_Q_BIAS_STATES:
-        obs, _ = env.reset(seed=env_seed if n == 0 else None)
-        rewards, entropies, done = [], [], False
-        while not done:
-            features = encoder(torch.as_tensor(obs, device=device)[None])
-            probs, _, entropy = policy(actor(features))
-            action = torch.multinomial(probs, 1, generator=generator)[:, 0]
-            if len(rewards) < SOFT_Q_BIAS_CUTOFF:
-                all_features.append(features)
-                all_actions.append(action)
-            obs, reward, terminated, truncated, _ = env.step(int(action.item()))
-            rewards.append(float(reward))
-            entropies.append(entropy)
-            done = terminated or truncated
-        bonuses = (alpha * torch.cat(entropies)).cpu().numpy()
-        all_g.append(soft_returns(rewards, bonuses, args.gamma, args.n_step)[:SOFT_Q_BIAS_CUTOFF])
-        n += len(all_g[-1])
-        if stop is not None and stop.received:
-            return {}
-    q = qf.critic_i_q(torch.cat(all_features), torch.cat(all_actions), args.critic_modes[0]).mean(0)
-    return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
-
-
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
-    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
-    options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
-    return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
-
-
-def norm_config(args: Args, kind: NormKind) -> NormConfig:
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
-
-
-def package_versions() -> dict[str, str]:
-    return {name: version(name) for name in ("torch", "gymnasium", "ale-py", "numpy", "tyro", "tensorboard")}
-
-
-def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
-    """The numpy Generators of the environments (no-op resets draw from them), which a checkpoint saves
-    besides the global RNGs. ALE's own emulator state restarts with the env (sticky actions are off)."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
-
-
-def main(args: Args) -> dict:
-    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    show_warnings_once()
-    args, ckpt = resume_args(args)
-    check_args(args)
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
-        print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
-            file=sys.stderr,
-        )
-    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
-    run_name = os.path.basename(run_dir)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
-    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
-    if not ckpt:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
-
-    env = make_env(args.env_id, args.seed, True, args.max_episode_frames)
-    # the evaluation env is seeded seed + 10_000, apart from training's, where the SD-SAC authors seed theirs with the
-    # run's seed (test_envs.seed(seed)). Kept: another seed would change every archived evaluation
-    eval_env = make_env(
-        args.env_id,
-        args.seed + 10_000,
-        False,
-        args.max_episode_frames,
-        os.path.join(run_dir, "videos") if args.capture_video else None,
-        args.eval_episodes,
-    )
-    eval_env.reset(seed=args.seed + 10_000)
-    # the Q-bias estimate's episodes: the learner's (a training env), reseeded at each evaluation
-    bias_env = make_env(args.env_id, args.seed + 20_000, True, args.max_episode_frames)
-    obs_shape, n_actions = env.observation_space.shape, int(env.action_space.n)
-
-    encoder = Encoder(obs_shape).to(device)
-    actor = Actor(encoder.out_dim, n_actions, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
-    qf = TwinCritic(encoder.out_dim, n_actions, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    encoder_target, qf_target = copy.deepcopy(encoder), copy.deepcopy(qf)
-    encoder_target.requires_grad_(False)
-    qf_target.requires_grad_(False)
-    q_optimizer = make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
-    target_entropy = args.target_entropy_ratio * math.log(n_actions)
-    log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
-    alpha = log_alpha.detach().exp()
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr) if args.autotune else None
-    storage = buffer_device(args.buffer_size * math.prod(obs_shape[1:]), device)  # the buffer on the GPU when it fits there
-    rb = ReplayBuffer(args.buffer_size, obs_shape[1:], args.n_step, args.gamma, device, storage)
-
-    # the update steps: eager, or under --compile each step's passes, losses and gradients as one graph
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(
-            data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, args, actor_step_passes
-        )
-
-    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-    start_time, update_start, eval_time = time.time(), None, 0.0  # update SPS counts neither warm-up nor evaluation
-    next_log = args.learning_starts
-    metrics: dict[str, torch.Tensor] = {}
-    uniform_entropy = math.log(n_actions)
-    objects = {"encoder": encoder, "actor": actor, "qf": qf, "encoder_target": encoder_target, "qf_target": qf_target}
-    objects |= {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "log_alpha": log_alpha, "alpha": alpha}
-    objects |= ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {}) | ({"buffer": rb} if args.checkpoint_buffer else {})
-    start_step, eval_due = 0, False
-    if ckpt:
-        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env))
-        start_step, summary, metrics, next_log = ckpt["step"], loop["summary"], loop["metrics"], loop["next_log"]
-        start_time, update_start, eval_time = restore_clock(loop["clock"])
-        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
-        rb.end_episode()
-        obs, _ = env.reset()  # the env's RNG goes on as saved; its episode does not
-    else:
-        obs, _ = env.reset(seed=args.seed)
-    rb.start(obs[-1])
-    progress = Progress(args.total_timesteps, start_step)
-    begun = f"resumed {ckpt['path']} at step {start_step}" if ckpt else f"run {run_dir}"
-    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
-    progress.write(
-        f"replay buffer: {args.buffer_size} slots x {rb.nbytes / args.buffer_size:.0f} bytes per stored transition = "
-        f"{rb.nbytes / 2**20:.0f} MiB on {rb.storage} (each frame stored once as uint8; obs and next_obs stacks would take "
-        f"{2 * math.prod(obs_shape)} bytes)"
-    )
-
-    def checkpoint() -> str:
-        clock = clock_state(start_time, update_start, eval_time)
-        loop = {"summary": summary, "metrics": metrics, "next_log": next_log, "clock": clock, "eval_due": eval_due}
-        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env), loop)
-
-    def evaluation() -> bool:
-        """Evaluate at the current step and log it; False when a stop signal cut it short (then nothing is logged
-        and the resumed run evaluates again)."""
-        nonlocal eval_time
-        t = time.time()
-        result = evaluate(encoder, actor, eval_env, args, device, stop)
-        if not stop.received:
-            result |= estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha.item(), summary["steps"], args, device, stop)
-        eval_time += (time.time() - t) if update_start else 0.0
-        if stop.received:
-            return False
-        for k, v in result.items():
-            writer.add_scalar(k, v, summary["steps"] - 1)
-        ret = result["eval/episodic_return"]
-        summary["final_eval_return"] = ret
-        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
-        progress.write(
-            f"step {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
-        )
-        return True
-
-    stop = StopSignals()
-    try:
-        if eval_due:
-            eval_due = not evaluation()
-        for global_step in range(start_step, args.total_timesteps):
-            # ALGO LOGIC: put action logic here (acting never updates running statistics)
-            if global_step < args.learning_starts:
-                # the entropy recorded for the entropy penalty is that of the policy that acted: uniform here
-                action, entropy = env.action_space.sample(), uniform_entropy
-            else:
-                set_mode(actor, "E")
-                with torch.no_grad():
-                    logits = actor(encoder(torch.as_tensor(obs, device=device)[None]))[0]
-                    action_t = torch.distributions.Categorical(logits=logits).sample()
-                    entropy = policy(logits)[2]
-                action = int(action_t.item())
-
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            if "episode" in info:
-                writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
-                writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
-                progress.last_return = float(info["episode"]["r"])
-            # a lost life is a termination for the learner (episodic life); a truncated step keeps its
-            # real next frame and bootstraps through it
-            rb.add(action, reward, terminated, terminated or truncated, entropy, next_obs[-1])
-            if terminated or truncated:
-                obs, _ = env.reset()
-                rb.start(obs[-1])
-            else:
-                obs = next_obs
-
-            # ALGO LOGIC: training
-            if global_step >= args.learning_starts and (global_step - args.learning_starts) % args.update_frequency == 0:
-                if update_start is None:
-                    update_start = time.time()
-                data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
-                mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                metrics |= actor_step(data, mix)  # update_actor
-                update_target(encoder, encoder_target, args.tau, args.target_norm_stats)
-                update_target(qf, qf_target, args.tau, args.target_norm_stats)
-                summary["updates"] += 1
-
-                if global_step >= next_log or global_step + args.update_frequency >= args.total_timesteps:  # and the last update
-                    next_log = global_step + args.log_freq
-                    values = {k: v.item() for k, v in metrics.items()} | {"losses/alpha": alpha.item()}
-                    for k, v in values.items():
-                        writer.add_scalar(k, v, global_step)
-                    writer.add_scalar("charts/SPS", int((global_step + 1) / (time.time() - start_time)), global_step)
-                    if not all(math.isfinite(v) for v in values.values()):
-                        summary["steps"] = global_step + 1
-                        summary["status"] = "diverged"
-                        print(f"diverged at step {global_step + 1}: a loss or Q value is not finite", file=sys.stderr)
-                        break
-
-            summary["steps"] = global_step + 1
-            progress.step(summary["steps"])
-            if summary["steps"] % args.eval_freq == 0 or summary["steps"] == args.total_timesteps:
-                eval_due = not evaluation()
-            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq == 0 and summary["steps"] < args.total_timesteps
-            stopping = stop.received  # read once: a signal arriving now is handled after the next step
-            if stopping or due:
-                path = checkpoint()
-            if stopping:
-                summary["status"] = "interrupted"
-                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
-                break
-        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
-            if args.checkpoint_freq or eval_due:
-                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
-            if summary["status"] == "running":
-                summary["status"] = "interrupted" if eval_due else "completed"
-    except KeyboardInterrupt:
-        summary["status"] = "interrupted"
-    finally:
-        stop.restore()
-        now = time.time()
-        summary["wall_time_s"] = now - start_time
-        # gradient steps per second once updates run (each comes with --update-frequency environment steps)
-        update_time = now - update_start - eval_time if update_start else 0.0
-        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        if args.save_model:
-            torch.save(
-                {
-                    "encoder": encoder.state_dict(),
-                    "actor": actor.state_dict(),
-                    "qf": qf.state_dict(),
-                    "encoder_target": encoder_target.state_dict(),
-                    "qf_target": qf_target.state_dict(),
-                    "log_alpha": log_alpha.detach(),
-                },
-                os.path.join(run_dir, "model.pt"),
-            )
-        env.close()
-        eval_env.close()
-        bias_env.close()
-        writer.close()
-    summary["run_dir"] = run_dir
-    return summary
 
 
 if __name__ == "__main__":
