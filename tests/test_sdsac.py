@@ -656,7 +656,7 @@ def test_evaluation_stops_at_the_episode_end_and_no_q_bias_before_critic_i_ran()
     encoder, _, actor, qf, *_ = tiny_agent(args)
     stop = SimpleNamespace(received=None)
     env = ScriptedGame(EVAL_EPISODES, on_step=lambda step: setattr(stop, "received", "SIGTERM") if step == 2 else None)
-    metrics = sd.evaluate(encoder, actor, env, args, torch.device("cpu"), stop)
+    metrics = sd.evaluate(encoder, actor, env, args.eval_episodes, torch.device("cpu"), stop)
     assert env.resets == 1 and len(env.log) == 7 and env.log[-1][-1]  # the first game played to its end, no other
     assert metrics == {"eval/episodic_return": 7.0}
     assert sd.estimate_soft_q_bias(encoder, actor, qf, LearnerEpisodes(EPISODES), ALPHA, 1, args, torch.device("cpu")) == {}
