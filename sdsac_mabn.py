@@ -551,20 +551,32 @@ def norm_config(args: Args, kind: NormKind) -> "NormConfig":
     return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
 
 
+class Nets(NamedTuple):
+    encoder: Encoder  # the shared convolutions, trained by the critic loss only
+    actor: Actor
+    qf: TwinCritic  # the twin critic heads Q1, Q2
+    encoder_target: Encoder
+    qf_target: TwinCritic
+
+
+class Temperature(NamedTuple):
+    log_alpha: torch.Tensor  # what the temperature loss trains (with --autotune)
+    alpha: torch.Tensor  # exp(log_alpha), a device tensor refreshed after each temperature step
+    target_entropy: float
+
+
+class Optimizers(NamedTuple):
+    actor: torch.optim.Optimizer
+    qf: torch.optim.Optimizer  # the critic heads and the shared encoder
+    alpha: torch.optim.Optimizer | None  # None without --autotune
+
+
 # The shared encoder, its target copy and its training are described in the module docstring (Layers, Encoder
 # updates). The encoder has no norm layer, so its train/eval flag does nothing and no step sets it; the norm
 # layers are in the actor and critic heads, whose mode every step sets.
-def critic_passes(
-    data: Batch,
-    encoder: Encoder,
-    encoder_target: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    qf_target: TwinCritic,
-    alpha: torch.Tensor,
-    args: Args,
-) -> dict[str, torch.Tensor]:
-    """The critic update's passes, its loss and the loss's gradients: under --compile, one graph (see update_critic)."""
+def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -> dict[str, torch.Tensor]:
+    """The critic update's passes (Actor-II, Critic-III, Critic-II), its loss and the loss's gradients."""
+    encoder, actor, qf, encoder_target, qf_target = nets
     with torch.no_grad():
         # Actor-II: the current policy's probabilities at s_{t+n}
         set_mode(actor, args.actor_modes[1])
@@ -593,41 +605,12 @@ def critic_passes(
     return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
 
 
-def update_critic(
-    data: Batch,
-    encoder: Encoder,
-    encoder_target: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    qf_target: TwinCritic,
-    alpha: torch.Tensor,
-    q_optimizer: torch.optim.Optimizer,
-    args: Args,
-    passes=critic_passes,
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self: torch.compile cannot
-    trace an optimizer without a graph break, so zero_grad and step run eagerly around the compiled graph."""
-    q_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, encoder, encoder_target, actor, qf, qf_target, alpha, args)
-    q_optimizer.step()
-    return metrics
-
-
-def actor_passes(
-    data: Batch,
-    mix: Batch | None,
-    encoder: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    target_entropy: float,
-    tune_alpha: bool,
-    args: Args,
-) -> dict[str, torch.Tensor]:
-    """The actor update's passes, its losses and their gradients: under --compile, one graph (see update_critic)."""
+def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature: Temperature, args: Args) -> dict[str, torch.Tensor]:
+    """The actor update's passes (Actor-I, Critic-I), the actor and temperature losses and their gradients."""
+    encoder, actor, qf = nets.encoder, nets.actor, nets.qf
+    log_alpha, alpha, target_entropy = temperature
     with torch.no_grad():
-        obs = data.obs if mix is None else torch.cat([data.obs, mix.obs])
+        obs = data.obs if buffer_x is None else torch.cat([data.obs, buffer_x.obs])
         features = encoder(obs)
     # Actor-I: pi(.|s_t) on the shared encoder's (detached) features
     set_mode(actor, args.actor_modes[0])
@@ -654,7 +637,7 @@ def actor_passes(
     # one-hot action drawn with those probabilities, so a policy equal to the behaviour policy gives 0 for
     # both (the variance of the probabilities themselves is not comparable with that of one-hot actions).
     n_actions = probs.shape[-1]
-    rows = probs.detach() if mix is None else torch.cat([probs.detach(), F.one_hot(mix.actions, n_actions).float()])
+    rows = probs.detach() if buffer_x is None else torch.cat([probs.detach(), F.one_hot(buffer_x.actions, n_actions).float()])
     m_c, m_b = rows.mean(0), F.one_hot(data.actions, n_actions).float().mean(0)
     metrics |= {
         "losses/actor_loss": actor_loss.detach(),
@@ -662,7 +645,7 @@ def actor_passes(
         "diagnostics/a_mean_diff": torch.linalg.vector_norm(m_c - m_b),
         "diagnostics/a_var_diff": torch.linalg.vector_norm(m_c * (1 - m_c) - m_b * (1 - m_b)),
     }
-    if not tune_alpha:
+    if not args.autotune:
         actor_loss.backward(inputs=list(actor.parameters()))
         return metrics
     # the temperature loss reuses Actor-I's entropy: no second actor pass. The two losses share no parameter, so one
@@ -672,40 +655,42 @@ def actor_passes(
     return metrics | {"losses/alpha_loss": alpha_loss.detach()}
 
 
-def update_actor(
-    data: Batch,
-    mix: Batch | None,
-    encoder: Encoder,
-    actor: Actor,
-    qf: TwinCritic,
-    log_alpha: torch.Tensor,
-    alpha: torch.Tensor,
-    actor_optimizer: torch.optim.Optimizer,
-    alpha_optimizer: torch.optim.Optimizer | None,
-    target_entropy: float,
-    args: Args,
-    passes=actor_passes,
-) -> dict[str, torch.Tensor]:
-    """One actor step (and temperature step), the optimizers eager around `passes` as in update_critic."""
-    actor_optimizer.zero_grad(set_to_none=True)
-    if alpha_optimizer is not None:
-        alpha_optimizer.zero_grad(set_to_none=True)
-    metrics = passes(data, mix, encoder, actor, qf, log_alpha, alpha, target_entropy, alpha_optimizer is not None, args)
-    actor_optimizer.step()
-    if alpha_optimizer is not None:
-        alpha_optimizer.step()
-        alpha.copy_(log_alpha.detach().exp())
-    return metrics
+def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, args: Args, backend: str = "inductor"):
+    """The two update steps main calls, update_critic(data) and update_actor(data, buffer_x): each zeroes the
+    gradients, computes them and steps its optimizers. The one place where --compile acts: each step's gradients
+    function is then one torch.compile graph, and the optimizers step eagerly around it (dynamo cannot trace them
+    without a graph break). backend: torch.compile's (the tests compile with lighter ones)."""
+    critic_grads, actor_grads = critic_gradients, actor_gradients
+    if args.compile:
+        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+
+    def update_critic(data: Batch) -> dict[str, torch.Tensor]:
+        optimizers.qf.zero_grad(set_to_none=True)
+        metrics = critic_grads(data, nets, temperature.alpha, args)
+        optimizers.qf.step()
+        return metrics
+
+    def update_actor(data: Batch, buffer_x: Batch | None) -> dict[str, torch.Tensor]:
+        optimizers.actor.zero_grad(set_to_none=True)
+        if optimizers.alpha is not None:
+            optimizers.alpha.zero_grad(set_to_none=True)
+        metrics = actor_grads(data, buffer_x, nets, temperature, args)
+        optimizers.actor.step()
+        if optimizers.alpha is not None:
+            optimizers.alpha.step()
+            temperature.alpha.copy_(temperature.log_alpha.detach().exp())
+        return metrics
+
+    return update_critic, update_actor
 
 
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each backward traced
-    into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an integer input
-    rather than a constant to recompile on. (The tests compile with backend="aot_eager": dynamo's guards and graph
-    breaks do not depend on the backend.)"""
+def compile_gradients(gradients, backend: str = "inductor"):
+    """A gradients function under torch.compile as --compile runs it: one graph, or an error (fullgraph), with each
+    backward traced into it (trace_autograd_ops) and BatchRenorm's host-side count of training forwards read as an
+    integer input rather than a constant to recompile on."""
     # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
     options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    compiled = torch.compile(gradients, fullgraph=True, backend=backend, options=options)
     return torch._dynamo.config.patch(trace_autograd_ops=True, allow_unspec_int_on_nn_module=True)(compiled)
 
 
@@ -804,34 +789,22 @@ def main(args: Args) -> dict:
     encoder = Encoder(obs_shape).to(device)
     actor = Actor(encoder.out_dim, n_actions, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
     qf = TwinCritic(encoder.out_dim, n_actions, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    encoder_target, qf_target = copy.deepcopy(encoder), copy.deepcopy(qf)
-    encoder_target.requires_grad_(False)
-    qf_target.requires_grad_(False)
-    q_optimizer = make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr)
-    actor_optimizer = make_optimizer(actor.parameters(), args, args.policy_lr)
-    target_entropy = args.target_entropy_ratio * math.log(n_actions)
+    encoder_target, qf_target = copy.deepcopy(encoder).requires_grad_(False), copy.deepcopy(qf).requires_grad_(False)
+    nets = Nets(encoder, actor, qf, encoder_target, qf_target)
     log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
-    alpha = log_alpha.detach().exp()
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.alpha_lr) if args.autotune else None
+    temperature = Temperature(log_alpha, log_alpha.detach().exp(), target_entropy=args.target_entropy_ratio * math.log(n_actions))
+    optimizers = Optimizers(
+        actor=make_optimizer(actor.parameters(), args, args.policy_lr),
+        qf=make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr),  # the critic loss trains the encoder
+        alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr) if args.autotune else None,
+    )
     storage = buffer_device(args.buffer_size * math.prod(obs_shape[1:]), device)  # the buffer on the GPU when it fits there
     rb = ReplayBuffer(args.buffer_size, obs_shape[1:], args.n_step, args.gamma, device, storage)
+    update_critic, update_actor = update_steps(nets, optimizers, temperature, args)  # eager, or --compile
 
-    # the update steps: eager, or under --compile each step's passes, losses and gradients as one graph
-    critic_step_passes, actor_step_passes = critic_passes, actor_passes
-    if args.compile:
-        critic_step_passes, actor_step_passes = compile_passes(critic_passes), compile_passes(actor_passes)
-
-    def critic_step(data: Batch) -> dict[str, torch.Tensor]:
-        return update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, args, critic_step_passes)
-
-    def actor_step(data: Batch, mix: Batch | None) -> dict[str, torch.Tensor]:
-        return update_actor(
-            data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, args, actor_step_passes
-        )
-
-    saved = {"encoder": encoder, "actor": actor, "qf": qf, "encoder_target": encoder_target, "qf_target": qf_target}
-    saved |= {"q_optimizer": q_optimizer, "actor_optimizer": actor_optimizer, "log_alpha": log_alpha, "alpha": alpha}
-    saved |= ({"alpha_optimizer": alpha_optimizer} if alpha_optimizer else {}) | {"buffer": rb}
+    saved = dict(nets._asdict()) | {"q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}  # what a checkpoint holds
+    saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha} | ({"alpha_optimizer": optimizers.alpha} if args.autotune else {})
+    saved |= {"buffer": rb}
     run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
     if run.resumed:
         rb.end_episode()  # the episode the killed run was collecting ends here: the env restarts from a reset
@@ -845,7 +818,8 @@ def main(args: Args) -> dict:
         result = evaluate(encoder, actor, eval_env, args.eval_episodes, device, run.stop)
         if run.stop.received:  # the evaluation is discarded (a resumed run repeats it): no Q-bias estimate
             return result
-        return result | estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha.item(), run.summary["steps"], args, device, run.stop)
+        alpha = temperature.alpha.item()
+        return result | estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha, run.summary["steps"], args, device, run.stop)
 
     with run.start(saved, env_generators(env, eval_env)):
         run.progress.write(
@@ -883,23 +857,23 @@ def main(args: Args) -> dict:
             # ALGO LOGIC: training (a gradient step every --update-frequency steps, the first at --learning-starts)
             if global_step >= args.learning_starts and (global_step - args.learning_starts) % args.update_frequency == 0:
                 data = rb.sample(args.batch_size)
-                metrics |= critic_step(data)  # update_critic
-                mix = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                metrics |= actor_step(data, mix)  # update_actor
+                metrics |= update_critic(data)
+                buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                metrics |= update_actor(data, buffer_x)
                 update_target(encoder, encoder_target, args.tau, args.target_norm_stats)
                 update_target(qf, qf_target, args.tau, args.target_norm_stats)
                 run.summary["updates"] += 1
                 last = global_step + args.update_frequency >= args.total_timesteps
                 if global_step >= run.counters["next_log"] or last:  # every --log-freq steps, and the last update
                     run.counters["next_log"] = global_step + args.log_freq
-                    run.log_metrics(global_step, metrics | {"losses/alpha": alpha})
+                    run.log_metrics(global_step, metrics | {"losses/alpha": temperature.alpha})
 
             if run.evaluation_due():  # every --eval-freq steps, and after the last
                 run.log_evaluation(evaluation())
 
     if args.save_model:
-        model = {"encoder": encoder, "actor": actor, "qf": qf, "encoder_target": encoder_target, "qf_target": qf_target}
-        torch.save({k: v.state_dict() for k, v in model.items()} | {"log_alpha": log_alpha.detach()}, os.path.join(run.dir, "model.pt"))
+        model = {k: v.state_dict() for k, v in nets._asdict().items()} | {"log_alpha": log_alpha.detach()}
+        torch.save(model, os.path.join(run.dir, "model.pt"))
     for e in (env, eval_env, bias_env):
         e.close()
     return run.summary

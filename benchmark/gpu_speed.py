@@ -156,9 +156,10 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
     q_opt = m.make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr)
     actor_opt = m.make_optimizer(actor.parameters(), args, args.policy_lr)
     log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
-    alpha, alpha_opt = log_alpha.detach().exp(), torch.optim.Adam([log_alpha], lr=args.alpha_lr)
-    target_entropy = args.target_entropy_ratio * math.log(n_actions)
-    critic_passes, actor_passes = wrap(m.critic_passes), wrap(m.actor_passes)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.alpha_lr) if args.autotune else None
+    temperature = m.Temperature(log_alpha, log_alpha.detach().exp(), args.target_entropy_ratio * math.log(n_actions))
+    nets, optimizers = m.Nets(encoder, actor, qf, encoder_target, qf_target), m.Optimizers(actor_opt, q_opt, alpha_opt)
+    critic_step, actor_step = m.update_steps(nets, optimizers, temperature, args, backend)  # eager or --compile, its own choice
 
     def batch(g):
         frames = lambda: torch.randint(0, 256, (b, *obs_shape), dtype=torch.uint8, generator=g, device=device)  # noqa: E731
@@ -167,10 +168,8 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
         return m.Batch(frames(), actions, u(b), frames(), u(b) * 0.97, u(b) * math.log(n_actions))
 
     def update(step, data):
-        metrics = m.update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_opt, args, critic_passes)
-        metrics |= m.update_actor(
-            data, None, encoder, actor, qf, log_alpha, alpha, actor_opt, alpha_opt, target_entropy, args, actor_passes
-        )
+        metrics = critic_step(data)
+        metrics |= actor_step(data, None)
         m.update_target(encoder, encoder_target, args.tau, args.target_norm_stats)
         m.update_target(qf, qf_target, args.tau, args.target_norm_stats)
         return metrics

@@ -49,14 +49,19 @@ def gradient_steps_per_second(args: "sd.Args", fill_steps: int, updates: int) ->
     encoder_target, qf_target = copy.deepcopy(encoder), copy.deepcopy(qf)
     encoder_target.requires_grad_(False)
     qf_target.requires_grad_(False)
-    q_optimizer = torch.optim.Adam([*encoder.parameters(), *qf.parameters()], lr=args.q_lr)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
-    alpha, log_alpha = torch.tensor(args.alpha), torch.tensor(math.log(args.alpha))
+    optimizers = sd.Optimizers(
+        actor=torch.optim.Adam(actor.parameters(), lr=args.policy_lr),
+        qf=torch.optim.Adam([*encoder.parameters(), *qf.parameters()], lr=args.q_lr),
+        alpha=None,
+    )
+    temperature = sd.Temperature(torch.tensor(math.log(args.alpha)), torch.tensor(args.alpha), 0.0)
+    nets = sd.Nets(encoder, actor, qf, encoder_target, qf_target)
+    update_critic, update_actor = sd.update_steps(nets, optimizers, temperature, args)
 
     def one_update() -> None:
         data = rb.sample(args.batch_size)
-        sd.update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, args)
-        sd.update_actor(data, None, encoder, actor, qf, log_alpha, alpha, actor_optimizer, None, 0.0, args)
+        update_critic(data)
+        update_actor(data, None)
         sd.update_target(encoder, encoder_target, args.tau, args.target_norm_stats)
         sd.update_target(qf, qf_target, args.tau, args.target_norm_stats)
 

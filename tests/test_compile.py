@@ -297,10 +297,11 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
 
 def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
     # bugs caught: the shared encoder's passes or the categorical policy breaking the graph, a backward that misses the
-    # encoder (trained by the critic loss only), compiled passes that compute something else than eager
+    # encoder (trained by the critic loss only), compiled passes that compute something else than eager, --compile
+    # ignored by update_steps
     m = script("sdsac")
     obs_shape, n_actions = (4, 36, 36), 3
-    args = m.Args(batch_size=B, actor_hidden=(8,), critic_hidden=(8,), env_id="ALE/Pong-v5", critic_modes="ETT")
+    args = m.Args(batch_size=B, actor_hidden=(8,), critic_hidden=(8,), env_id="ALE/Pong-v5", critic_modes="ETT", autotune=True)
     runs, warm = {}, {}
     torch._dynamo.reset()
     counters.clear()
@@ -316,9 +317,10 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
         )
         log_alpha = torch.tensor(-1.0, requires_grad=True)
         alpha, alpha_opt = log_alpha.detach().exp(), torch.optim.Adam([log_alpha], lr=1e-3)
-        passes = (m.critic_passes, m.actor_passes)
-        if kind == "compiled":
-            passes = tuple(m.compile_passes(p, backend="aot_eager") for p in passes)
+        nets, optimizers = m.Nets(encoder, actor, qf, encoder_target, qf_target), m.Optimizers(actor_opt, q_opt, alpha_opt)
+        temperature = m.Temperature(log_alpha, alpha, 0.5)
+        steps_args = dataclasses.replace(args, compile=kind == "compiled")
+        update_critic, update_actor = m.update_steps(nets, optimizers, temperature, steps_args, backend="aot_eager")
         g, out = torch.Generator().manual_seed(1), []
         for step in range(6):
             data = m.Batch(
@@ -330,8 +332,8 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
                 torch.rand(B, generator=g),
             )
             m.set_mode(actor, "E")  # acting
-            metrics = m.update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_opt, args, passes[0])
-            metrics |= m.update_actor(data, None, encoder, actor, qf, log_alpha, alpha, actor_opt, alpha_opt, 0.5, args, passes[1])
+            metrics = update_critic(data)
+            metrics |= update_actor(data, None)
             m.update_target(encoder, encoder_target, args.tau, args.target_norm_stats)
             m.update_target(qf, qf_target, args.tau, args.target_norm_stats)
             out.append(metrics)
@@ -339,6 +341,7 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
                 warm.update(counters["stats"])
         runs[kind] = (out, (encoder, actor, qf))
     assert not counters["graph_break"], dict(counters["graph_break"])
+    assert warm["unique_graphs"] >= 2, "a step not compiled"
     assert counters["stats"]["unique_graphs"] == warm["unique_graphs"], "a recompile after the first updates"
     assert_same_run(runs["eager"][0], runs["compiled"][0], runs["eager"][1], runs["compiled"][1])
 

@@ -64,11 +64,20 @@ def tiny_batch(seed=1, n=BATCH) -> "sd.Batch":
     )
 
 
+def update_steps(args, encoder, encoder_target, actor, qf, qf_target, q_opt=None, actor_opt=None, **temperature):
+    """sdsac_mabn.py's update_critic(data) and update_actor(data, buffer_x), built by its update_steps as main builds
+    them; temperature: log_alpha, alpha (default --alpha), alpha_opt, target_entropy (default 0)."""
+    alpha = temperature.get("alpha", torch.tensor(args.alpha))
+    log_alpha, target_entropy = temperature.get("log_alpha", alpha.log()), temperature.get("target_entropy", 0.0)
+    nets = sd.Nets(encoder, actor, qf, encoder_target, qf_target)
+    optimizers = sd.Optimizers(actor_opt, q_opt, temperature.get("alpha_opt"))
+    return sd.update_steps(nets, optimizers, sd.Temperature(log_alpha, alpha, target_entropy), args)
+
+
 def run_update(args, agent, data, mix=None):
-    encoder, encoder_target, actor, qf, qf_target, q_opt, actor_opt = agent
-    alpha = torch.tensor(args.alpha)
-    m = sd.update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_opt, args)
-    return m | sd.update_actor(data, mix, encoder, actor, qf, torch.tensor(0.0), alpha, actor_opt, None, 0.0, args)
+    update_critic, update_actor = update_steps(args, *agent)
+    m = update_critic(data)
+    return m | update_actor(data, mix)
 
 
 def record_norm_passes(nets: dict) -> list:
@@ -160,13 +169,12 @@ def test_every_step_runs_in_its_letters_mode(actor_modes, critic_modes):
     data = tiny_batch()
     target_params = [p.clone() for p in [*qf_target.parameters(), *encoder_target.parameters()]]
 
-    *_, q_opt, actor_opt = agent
-    alpha = torch.tensor(args.alpha)
-    sd.update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_opt, args)
+    update_critic, update_actor = update_steps(args, *agent)
+    update_critic(data)
     critic_params = {k: v.clone() for k, v in [*encoder.named_parameters(), *qf.named_parameters()]}
     for p in [*encoder.parameters(), *qf.parameters()]:
         p.grad = None
-    sd.update_actor(data, None, encoder, actor, qf, torch.tensor(0.0), alpha, actor_opt, None, 0.0, args)
+    update_actor(data, None)
     for h in handles:
         h.remove()
 
@@ -209,7 +217,8 @@ def test_critic_i_pass_gives_no_gradient_to_any_critic_row():
     args = tiny_args(critic_modes="TTT", critic_i_mix_ratio=2)
     encoder, encoder_target, actor, qf, qf_target, q_opt, actor_opt = tiny_agent(args)
     mix = tiny_batch(seed=7, n=BATCH // 2)
-    sd.update_actor(tiny_batch(), mix, encoder, actor, qf, torch.tensor(0.0), torch.tensor(0.05), actor_opt, None, 0.0, args)
+    _, update_actor = update_steps(args, encoder, encoder_target, actor, qf, qf_target, q_opt, actor_opt)
+    update_actor(tiny_batch(), mix)
     assert all(p.grad is None for p in [*encoder.parameters(), *qf.parameters()])
     assert all(p.grad is not None for p in actor.parameters())
 
@@ -280,7 +289,8 @@ def test_soft_target_and_critic_loss(actor_modes, critic_modes, sdsac):
     y = data.returns + GAMMA**M_STEPS * (1 - TERMINATED) * v_next
     assert torch.equal(y[TERMINATED == 1], data.returns[TERMINATED == 1])  # the test's own target: no bootstrap there
     q_opt = torch.optim.SGD([*encoder.parameters(), *qf.parameters()], lr=LR)
-    metrics = sd.update_critic(data, encoder, encoder_target, actor, qf, qf_target, torch.tensor(ALPHA), q_opt, args)
+    update_critic, _ = update_steps(args, encoder, encoder_target, actor, qf, qf_target, q_opt, alpha=torch.tensor(ALPHA))
+    metrics = update_critic(data)
     plain = [F.mse_loss(q[k], y) for k in range(2)]
     if sdsac:  # the authors' Q-clip per critic: max(MSE(Q, y), MSE(Qbar + clip(Q - Qbar, -c, c), y))
         clipped = [F.mse_loss(anchor[k] + torch.clamp(q[k] - anchor[k], -0.05, 0.05), y) for k in range(2)]
@@ -308,13 +318,17 @@ def test_actor_and_temperature_losses_and_diagnostics(actor_modes, critic_modes,
     # sign flipped (alpha then moves the wrong way); alpha not refreshed from log_alpha; a_mean_diff / a_var_diff
     # over the policy's rows only (not Critic-I's whole batch) or with the variance of the probabilities;
     # critic_i_batch without the mixed-in rows
-    args = tiny_args(actor_modes=actor_modes, critic_modes=critic_modes, avg_q=sdsac, entropy_penalty=sdsac, critic_i_mix_ratio=mixed)
+    args = tiny_args(
+        actor_modes=actor_modes, critic_modes=critic_modes, avg_q=sdsac, entropy_penalty=sdsac, critic_i_mix_ratio=mixed, autotune=True
+    )
     encoder, encoder_target, actor, qf, qf_target = perturbed_agent(args)
     data, mix = loss_batch(), tiny_batch(seed=2, n=mixed) if mixed else None
     log_alpha, alpha, target_entropy = torch.tensor(math.log(ALPHA), requires_grad=True), torch.tensor(ALPHA), 0.5
     enc0, actor0, qf0 = copy.deepcopy(encoder), copy.deepcopy(actor), copy.deepcopy(qf)
     actor_opt, alpha_opt = torch.optim.SGD(actor.parameters(), lr=LR), torch.optim.SGD([log_alpha], lr=LR)
-    metrics = sd.update_actor(data, mix, encoder, actor, qf, log_alpha, alpha, actor_opt, alpha_opt, target_entropy, args)
+    temperature = dict(log_alpha=log_alpha, alpha=alpha, alpha_opt=alpha_opt, target_entropy=target_entropy)
+    _, update_actor = update_steps(args, encoder, encoder_target, actor, qf, qf_target, None, actor_opt, **temperature)
+    metrics = update_actor(data, mix)
     obs = torch.cat([data.obs, mix.obs]) if mixed else data.obs
     with torch.no_grad():
         features = encoder_by_hand(enc0, obs)
@@ -360,20 +374,10 @@ def test_action_diagnostics_vanish_when_the_policy_is_the_behaviour_policy():
     data = tiny_batch()._replace(actions=torch.tensor([0, 1, 2, 2, 1, 0]))  # the behaviour policy's draw, balanced
     mix = tiny_batch(seed=3, n=3)._replace(actions=torch.tensor([2, 0, 1]))
 
+    _, update_actor = update_steps(args, encoder, None, actor, qf, None, None, torch.optim.SGD(actor.parameters(), lr=0.0))
+
     def diagnostics(mix):
-        m = sd.update_actor(
-            data,
-            mix,
-            encoder,
-            actor,
-            qf,
-            torch.tensor(0.0),
-            torch.tensor(0.05),
-            torch.optim.SGD(actor.parameters(), lr=0.0),
-            None,
-            0.0,
-            args,
-        )
+        m = update_actor(data, mix)
         return m["diagnostics/a_mean_diff"].item(), m["diagnostics/a_var_diff"].item()
 
     assert diagnostics(mix) == pytest.approx((0.0, 0.0), abs=1e-6)
@@ -595,9 +599,8 @@ def test_soft_q_bias_estimate_on_hand_made_episodes(critic_modes, avg_q, monkeyp
     args = tiny_args(critic_modes=critic_modes, critic_i_mix_ratio=mixed, avg_q=avg_q, gamma=GAMMA, n_step=3)
     encoder, _, actor, qf, _ = perturbed_agent(args)
     data, mix = loss_batch(), tiny_batch(seed=2, n=mixed) if mixed else None
-    sd.update_actor(
-        data, mix, encoder, actor, qf, torch.tensor(0.0), torch.tensor(ALPHA), torch.optim.SGD(actor.parameters(), lr=LR), None, 0.0, args
-    )
+    _, update_actor = update_steps(args, encoder, None, actor, qf, None, None, torch.optim.SGD(actor.parameters(), lr=LR))
+    update_actor(data, mix)
     before = snapshot(encoder, actor, qf)
     env = LearnerEpisodes(EPISODES)
     rng_before = torch.get_rng_state()
@@ -803,21 +806,20 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
     # SGD ignoring its lr
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 40)  # a short Q-bias estimate (tested on its own above)
-    events, nets = [], {}
-    real = {name: getattr(sd, name) for name in ("update_critic", "update_actor", "update_target")}
+    events, seen = [], {}
+    real = {name: getattr(sd, name) for name in ("update_steps", "critic_gradients", "actor_gradients", "update_target")}
 
-    def update_critic(data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, *a):
-        nets.update({id(encoder): "encoder", id(encoder_target): "encoder_target", id(qf): "qf", id(qf_target): "qf_target"})
-        assert q_optimizer.param_groups[0]["lr"] == 2e-4
-        assert [id(p) for p in q_optimizer.param_groups[0]["params"]] == [id(p) for p in [*encoder.parameters(), *qf.parameters()]]
+    def update_steps(nets, optimizers, temperature, args):
+        seen.update(nets=nets, optimizers=optimizers, temperature=temperature)
+        return real["update_steps"](nets, optimizers, temperature, args)
+
+    def critic_gradients(*a):
         events.append("critic")
-        return real["update_critic"](data, encoder, encoder_target, actor, qf, qf_target, alpha, q_optimizer, *a)
+        return real["critic_gradients"](*a)
 
-    def update_actor(data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a):
-        assert actor_optimizer.param_groups[0]["lr"] == 1e-4 and alpha_optimizer.param_groups[0]["lr"] == 3e-3
-        assert target_entropy == pytest.approx(0.7 * math.log(4))  # Breakout's 4 actions (NOOP, FIRE, RIGHT, LEFT)
+    def actor_gradients(*a):
         events.append("actor")
-        return real["update_actor"](data, mix, encoder, actor, qf, log_alpha, alpha, actor_optimizer, alpha_optimizer, target_entropy, *a)
+        return real["actor_gradients"](*a)
 
     def update_target(online, target, tau, norm_stats):
         old_params, old_stats = [p.clone() for p in target.parameters()], [b.clone() for b in sd.norm_buffers(target)]
@@ -826,13 +828,24 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
             torch.testing.assert_close(new, old + 0.25 * (src - old))
         for new, old, src in zip(sd.norm_buffers(target), old_stats, sd.norm_buffers(online), strict=True):
             torch.testing.assert_close(new, old + 0.25 * (src - old))  # soft
-        events.append(f"{nets[id(online)]}->{nets[id(target)]}")
+        names = {id(net): name for name, net in seen["nets"]._asdict().items()}
+        events.append(f"{names[id(online)]}->{names[id(target)]}")
 
-    for name, spy in (("update_critic", update_critic), ("update_actor", update_actor), ("update_target", update_target)):
+    for name, spy in (("update_steps", update_steps), ("critic_gradients", critic_gradients), ("actor_gradients", actor_gradients)):
         monkeypatch.setattr(sd, name, spy)
+    monkeypatch.setattr(sd, "update_target", update_target)
     lrs = dict(q_lr=2e-4, policy_lr=1e-4, alpha_lr=3e-3, autotune=True, target_entropy_ratio=0.7)
     sd.main(tiny_args(**LOOP_ARGS | lrs | dict(tau=0.25, target_norm_stats="soft", total_timesteps=40)))
     assert events == ["critic", "actor", "encoder->encoder_target", "qf->qf_target"] * 5  # steps 30, 32, ..., 38
+    nets, optimizers, temperature = seen["nets"], seen["optimizers"], seen["temperature"]
+    assert temperature.target_entropy == pytest.approx(0.7 * math.log(4))  # Breakout's 4 actions (NOOP, FIRE, RIGHT, LEFT)
+    for optimizer, params, lr in (
+        (optimizers.qf, [*nets.encoder.parameters(), *nets.qf.parameters()], 2e-4),
+        (optimizers.actor, nets.actor.parameters(), 1e-4),
+        (optimizers.alpha, [temperature.log_alpha], 3e-3),
+    ):
+        (group,) = optimizer.param_groups
+        assert group["lr"] == lr and [id(p) for p in group["params"]] == [id(p) for p in params]
     sgd = sd.make_optimizer([torch.zeros(1, requires_grad=True)], tiny_args(optimizer="sgd"), 0.05)
     assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05  # --optimizer sgd keeps the flag's rate
 
@@ -1006,13 +1019,12 @@ def test_cli_smoke_on_pong(tmp_path):
 
 def test_divergence_stops_the_run_with_status_diverged(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    real_update_critic = sd.update_critic
+    real_critic_gradients = sd.critic_gradients
 
-    def exploding_update_critic(*a, **kw):
-        metrics = real_update_critic(*a, **kw)
-        return metrics | {"losses/qf_loss": torch.tensor(float("nan"))}
+    def exploding_critic_gradients(*a):
+        return real_critic_gradients(*a) | {"losses/qf_loss": torch.tensor(float("nan"))}
 
-    monkeypatch.setattr(sd, "update_critic", exploding_update_critic)
+    monkeypatch.setattr(sd, "critic_gradients", exploding_critic_gradients)
     args = tiny_args(total_timesteps=400, learning_starts=100, buffer_size=500, log_freq=50, eval_episodes=1, max_episode_frames=400)
     summary = sd.main(args)
     assert summary["status"] == "diverged" and summary["steps"] == 101 and summary["updates"] == 1
