@@ -94,8 +94,7 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """run each update step's passes, losses and gradients as one torch.compile graph (the optimizer steps stay
-    eager); the first updates compile (minutes on a CPU), later ones never recompile"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait for it)"""
     track: bool = False
     """log to Weights and Biases as well (needs `pip install wandb`)"""
     wandb_project_name: str = "ma-bn"
@@ -194,20 +193,15 @@ class Args:
     eval_episodes: int = 10
     """full-game episodes per evaluation (no episodic life, raw rewards)"""
     log_freq: int = 1_000
-    """environment steps between logged losses (at the next gradient step); also how often divergence is
-    checked (the only host sync besides acting)"""
+    """environment steps between logged losses (at the next gradient step), which is also when divergence is checked"""
     checkpoint_freq: int = 250_000
-    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept; also one at the end); 0 = off.
-    SIGTERM (e.g. SLURM preemption) or SIGINT (Ctrl-C) at any time finishes the current step, writes a checkpoint,
-    sets summary.json's status to interrupted and exits with status 130"""
+    """environment steps between checkpoints in `<run dir>/checkpoints` (the two newest are kept, and one at the end);
+    0 = off. SIGTERM or Ctrl-C finishes the step, writes a checkpoint and exits with status 130"""
     checkpoint_buffer: bool = True
-    """save the replay buffer's filled part in checkpoints; without it they are small, but a resumed run refills the
-    buffer (--learning-starts more steps of random actions) before it updates again"""
+    """save the replay buffer's filled part in checkpoints (without it, a resumed run refills the buffer first)"""
     resume: str | None = None
-    """continue a run, in its run directory, from a checkpoint file or a run directory's newest checkpoint: networks,
-    optimizers, buffer, RNGs, counters and logs go on as saved, but the environment restarts from a reset (an env's
-    internal state cannot in general be saved). Flags left at their defaults take the run's values; changing one that
-    shapes the run (env, sizes, norms, modes, ...) is refused"""
+    """continue a run in its run directory, from a checkpoint file or the directory's newest one (the environment
+    restarts from a reset); flags left out take the run's values, and a changed flag that shapes the run is refused"""
 
 
 def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
