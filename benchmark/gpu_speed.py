@@ -82,8 +82,7 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
             )
         q_lr, policy_lr = (args.learning_rate, args.learning_rate) if name == "ddpg" else (args.q_lr, args.policy_lr)
         q_opt, actor_opt = m.make_optimizer(qf.parameters(), args, q_lr), m.make_optimizer(actor.parameters(), args, policy_lr)
-        critic_passes, actor_passes = (None, None) if name in ("sac", "crossq", "ddpg") else (wrap(m.critic_passes), wrap(m.actor_passes))
-        if name == "ddpg":  # its update_steps makes the eager / --compile / --cudagraphs choice itself
+        if name == "ddpg":  # update_steps makes the eager / --compile / --cudagraphs choice (in every MLP script)
             actor_target, qf_target = m.copy.deepcopy(actor).requires_grad_(False), m.copy.deepcopy(qf).requires_grad_(False)
             nets = m.Nets(actor, actor_target, qf, qf_target)
             critic_step, actor_step = m.update_steps(nets, m.Optimizers(actor_opt, q_opt), args, backend)
@@ -94,15 +93,9 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
             alpha_opt = torch.optim.Adam([log_alpha], lr=1e-3, capturable=capturable)
             target_entropy = -float(act_dim)
 
-        if name in ("sac", "crossq"):  # their update_steps make the eager / --compile / --cudagraphs choice themselves
             nets = m.Nets(actor, qf, qf_target) if name == "sac" else m.Nets(actor, qf)
             optimizers = m.Optimizers(actor_opt, q_opt, alpha_opt)
             critic_step, actor_step = m.update_steps(nets, optimizers, m.Temperature(log_alpha, alpha, target_entropy), args, backend)
-        elif graphed and name == "crossq":
-            from tensordict.nn import CudaGraphModule
-
-            warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
-            critic_step, actor_step = CudaGraphModule(critic_step, warmup=warmup), CudaGraphModule(actor_step, warmup=warmup)
         delay = args.policy_delay if name == "crossq" else args.policy_frequency
 
         def update(step, data):
