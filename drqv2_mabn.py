@@ -163,8 +163,196 @@ class Args:
     shapes the run (env, sizes, norms, modes, ...) is refused"""
 
 
-class ConfigError(ValueError):
-    """A bad command-line value; its message is one sentence for the user."""
+def import_dm_control():
+    """mujoco and dm_control load their OpenGL backend at import, so a missing one fails here; they are
+    imported here rather than at the top so that the failure gets its one sentence."""
+    try:
+        from dm_control import manipulation, suite
+    except (ImportError, OSError, RuntimeError, AttributeError) as e:
+        raise ConfigError(GL_HELP.format(error=f"{type(e).__name__}: {e}")) from e
+    return suite, manipulation
+
+
+def dmc_tasks() -> dict[str, tuple[str, str]]:
+    """--env-id -> (domain, task): every suite task as domain_task (suite.ALL_TASKS, as DrQ-v2 accepts: the
+    BENCHMARKING set plus the extra quadruped, dog, ... tasks; ball_in_cup_catch also as DrQ-v2's cup_catch),
+    and the manipulation task reach_duplo (dm_control's reach_duplo_vision)."""
+    suite, _ = import_dm_control()
+    tasks = {f"{domain}_{task}": (domain, task) for domain, task in suite.ALL_TASKS}
+    tasks["cup_catch"] = ("ball_in_cup", "catch")
+    tasks["reach_duplo"] = ("manipulation", "reach_duplo_vision")
+    return tasks
+
+
+class PixelEnv:
+    """DrQ-v2's pixel pipeline: each action repeated `action_repeat` times (rewards summed, discounts
+    multiplied), actions in [-1, 1] rescaled to the task's bounds, one 84x84 frame rendered per agent
+    step (camera 2 for quadruped, 0 otherwise; reach_duplo's own front_close camera) and the last
+    `frame_stack` frames stacked channel-first; a new episode's stack repeats its first frame."""
+
+    def __init__(self, env_id: str, seed: int, frame_stack: int, action_repeat: int):
+        suite, manipulation = import_dm_control()
+        domain, task = dmc_tasks()[env_id]
+        # self.random: the RNG that draws the episodes, which a checkpoint saves; a composer task (reach_duplo) has no
+        # task.random, its episodes are drawn from the environment's random_state
+        if domain == "manipulation":
+            self.env, self.camera = manipulation.load(task, seed=seed), None
+            self.random: np.random.RandomState = self.env.random_state
+        else:
+            self.env = suite.load(domain, task, task_kwargs={"random": seed}, visualize_reward=False)
+            self.camera = 2 if domain == "quadruped" else 0
+            self.random = self.env.task.random
+        spec = self.env.action_spec()
+        self.low, self.high = spec.minimum.astype(np.float64), spec.maximum.astype(np.float64)
+        self.act_dim = int(np.prod(spec.shape))
+        self.action_repeat = action_repeat
+        self.frames: deque[np.ndarray] = deque(maxlen=frame_stack)
+        self.obs_shape = (3 * frame_stack, IMAGE_SIZE, IMAGE_SIZE)
+
+    def _frame(self, time_step) -> np.ndarray:
+        if self.camera is None:
+            pixels = time_step.observation["front_close"][0]
+        else:
+            pixels = self.env.physics.render(IMAGE_SIZE, IMAGE_SIZE, camera_id=self.camera)
+        return np.ascontiguousarray(pixels.transpose(2, 0, 1))
+
+    def reset(self) -> np.ndarray:
+        frame = self._frame(self.env.reset())
+        for _ in range(self.frames.maxlen):
+            self.frames.append(frame)
+        return np.concatenate(self.frames)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, float, bool]:
+        """One agent step: (stacked obs, summed reward, product of discounts, episode over)."""
+        action = self.low + (np.asarray(action, dtype=np.float64) + 1.0) * 0.5 * (self.high - self.low)
+        reward, discount = 0.0, 1.0
+        for _ in range(self.action_repeat):
+            time_step = self.env.step(action)
+            reward += (time_step.reward or 0.0) * discount
+            discount *= time_step.discount
+            if time_step.last():
+                break
+        self.frames.append(self._frame(time_step))
+        return np.concatenate(self.frames), reward, discount, time_step.last()
+
+    @property
+    def frame(self) -> np.ndarray:
+        return self.frames[-1]
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def env_generators(env: PixelEnv, eval_env: PixelEnv, rb: "FrameReplayBuffer") -> dict:
+    """The RNGs a checkpoint saves besides the global ones: the dm_control tasks' and the buffer's."""
+    return {"env": env.random, "eval_env": eval_env.random, "buffer": rb.rng}
+
+
+@torch.no_grad()
+def weight_init(module: nn.Module) -> None:
+    """DrQ-v2's initialization: orthogonal weights (ReLU gain for convs), zero biases; each member of an
+    ensemble is initialized as its own Linear would be."""
+    if isinstance(module, nn.Linear):
+        nn.init.orthogonal_(module.weight)
+        module.bias.zero_()
+    elif isinstance(module, nn.Conv2d):
+        nn.init.orthogonal_(module.weight, nn.init.calculate_gain("relu"))
+        module.bias.zero_()
+    elif isinstance(module, EnsembleLinear):
+        for weight in module.weight:
+            nn.init.orthogonal_(weight)
+        module.bias.zero_()
+
+
+def random_shift(obs: torch.Tensor, pad: int = 4) -> torch.Tensor:
+    """DrQ-v2's augmentation: replicate-pad by `pad` pixels, then crop back at a random integer offset per
+    sample, in [0, 2 * pad] along each axis. DrQ-v2 takes the same crops with grid_sample; gathering
+    clamped indices of the unpadded image is the same operation, exact, and works on uint8."""
+    n, _, h, w = obs.shape
+    shift = torch.randint(0, 2 * pad + 1, (2, n, 1), device=obs.device) - pad
+    rows = (shift[0] + torch.arange(h, device=obs.device)).clamp(0, h - 1)[:, :, None]
+    cols = (shift[1] + torch.arange(w, device=obs.device)).clamp(0, w - 1)[:, None, :]
+    return obs[torch.arange(n, device=obs.device)[:, None, None], :, rows, cols].permute(0, 3, 1, 2)
+
+
+class Encoder(nn.Module):
+    """DrQ-v2's encoder: obs / 255 - 0.5, then 4 convs of 32 channels (3x3, strides 2, 1, 1, 1) with ReLU.
+    With --encoder-norm bn a BatchNorm2d follows each conv."""
+
+    def __init__(self, obs_shape: tuple[int, int, int], norm: str = "none"):
+        super().__init__()
+        layers: list[nn.Module] = []
+        channels = obs_shape[0]
+        for stride in (2, 1, 1, 1):
+            layers.append(nn.Conv2d(channels, 32, 3, stride=stride))
+            if norm == "bn":
+                layers.append(nn.BatchNorm2d(32))
+            layers.append(nn.ReLU())
+            channels = 32
+        self.convnet = nn.Sequential(*layers)
+        side = (obs_shape[1] - 3) // 2 + 1 - 6
+        self.repr_dim = 32 * side * side
+        self.apply(weight_init)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.convnet(obs.float() / 255.0 - 0.5).flatten(1)
+
+
+def trunk(repr_dim: int, feature_dim: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(repr_dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
+
+
+class Actor(nn.Module):
+    """Deterministic policy mu(s) = tanh(policy(trunk(h))); exploration noise is added outside."""
+
+    def __init__(self, repr_dim: int, act_dim: int, feature_dim: int, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        self.trunk = trunk(repr_dim, feature_dim)
+        self.policy = MLP(feature_dim, hidden, act_dim, norm)
+        self.apply(weight_init)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.policy(self.trunk(h))[0])
+
+
+class Critic(nn.Module):
+    """Q1 and Q2 over one trunk, as DrQ-v2: (h, a) -> [2, B]; the heads are one ensemble of two MLPs, and the
+    trunk (Linear -> LayerNorm -> Tanh) has no batch norm, so only the heads' modes matter."""
+
+    def __init__(self, repr_dim: int, act_dim: int, feature_dim: int, hidden: tuple[int, ...], norm: "NormConfig"):
+        super().__init__()
+        self.trunk = trunk(repr_dim, feature_dim)
+        self.heads = MLP(feature_dim + act_dim, hidden, 1, norm, members=2)
+        self.apply(weight_init)
+        self.critic_i_batch: torch.Tensor | None = None  # the heads' input in the last Critic-I pass, for the Q bias
+
+    def forward(self, h: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.heads_q(self.head_input(h, actions))
+
+    def head_input(self, h: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """[trunk(h), a], the input of the Q heads."""
+        return torch.cat([self.trunk(h), actions], dim=1)
+
+    def heads_q(self, x: torch.Tensor) -> torch.Tensor:
+        return self.heads(x)[..., 0]
+
+    def critic_i_q(self, x: torch.Tensor, letter: str) -> torch.Tensor:
+        """min_k Q_k from the heads' input x as Critic-I computes it, moving no running statistic: in E with the
+        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        if letter == "T":
+            return self.heads.with_batch_stats(x, self.critic_i_batch)[..., 0].min(0).values
+        set_mode(self, "E")
+        return self.heads_q(x).min(0).values
+
+
+def noisy_action(mu: torch.Tensor, std: float, clip: float | None) -> torch.Tensor:
+    """DrQ-v2's TruncatedNormal sample: mu + N(0, std^2) noise (clipped to [-clip, clip] in updates),
+    then clamped into (-1, 1) with a straight-through gradient."""
+    noise = torch.randn_like(mu) * std
+    if clip is not None:
+        noise = noise.clamp(-clip, clip)
+    x = mu + noise
+    return x - x.detach() + x.detach().clamp(-1.0 + 1e-6, 1.0 - 1e-6)
 
 
 def schedule(spec: str, step: int) -> float:
@@ -198,42 +386,589 @@ def schedule(spec: str, step: int) -> float:
     raise ValueError(spec)
 
 
-GL_HELP = (
-    "no OpenGL backend could render ({error}): on a headless Linux machine set MUJOCO_GL=egl "
-    "(system package libegl1, with a GPU driver or Mesa) or MUJOCO_GL=osmesa (system package libosmesa6)."
-)
+def norm_config(args: Args, kind: NormKind) -> "NormConfig":
+    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
 
 
-def import_dm_control():
-    """mujoco and dm_control load their OpenGL backend at import, so a missing one fails here; they are
-    imported here rather than at the top so that the failure gets its one sentence."""
+class Nets(NamedTuple):
+    encoder: Encoder
+    actor: Actor
+    critic: Critic
+    critic_target: Critic
+
+
+def make_nets(obs_shape: tuple[int, int, int], act_dim: int, args: Args, device: torch.device) -> Nets:
+    encoder = Encoder(obs_shape, args.encoder_norm).to(device)
+    actor = Actor(encoder.repr_dim, act_dim, args.feature_dim, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
+    critic = Critic(encoder.repr_dim, act_dim, args.feature_dim, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
+    critic_target = copy.deepcopy(critic)
+    critic_target.requires_grad_(False)
+    return Nets(encoder, actor, critic, critic_target)
+
+
+class Batch(NamedTuple):
+    obs: torch.Tensor  # uint8 [B, 3 * frame_stack, H, W]
+    actions: torch.Tensor
+    rewards: torch.Tensor  # n-step discounted reward sum
+    discounts: torch.Tensor  # product of gamma * env discount over the window: the bootstrap weight
+    next_obs: torch.Tensor
+
+
+def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr)
+    return torch.optim.Adam(params, lr=lr)
+
+
+def encode(encoder: Encoder, data: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random shifts, then the encoder in T mode (as DrQ-v2 trains it): s_t with gradient (the critic
+    loss trains the encoder), s_{t+1} without."""
+    set_mode(encoder, "T")
+    h = encoder(random_shift(data.obs))
+    with torch.no_grad():
+        next_h = encoder(random_shift(data.next_obs))
+    return h, next_h
+
+
+def critic_passes(
+    h: torch.Tensor, next_h: torch.Tensor, data: Batch, nets: Nets, std: float, args: Args
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The critic update's passes and its loss: under --compile, one graph (see update_critic)."""
+    with torch.no_grad():
+        # Actor-II: target-policy smoothing, a_{t+1} = mu(s_{t+1}) + clipped noise
+        set_mode(nets.actor, args.actor_modes[1])
+        next_actions = noisy_action(nets.actor(next_h), std, args.stddev_clip)
+        # Critic-III: y = sum_k gamma^k r_{t+k} + gamma^n min_k Q_target_k(s_{t+n}, a_{t+n})
+        set_mode(nets.critic_target, args.critic_modes[2])
+        next_q = nets.critic_target(next_h, next_actions).min(0).values
+        target = data.rewards + data.discounts * next_q
+    # Critic-II: both critics regress on the buffer's (s_t, a_t); the encoder learns from this loss
+    set_mode(nets.critic, args.critic_modes[1])
+    q = nets.critic(h, data.actions)
+    qf_loss = (q - target).square().mean(1).sum()
+    return qf_loss, {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
+
+
+def update_critic(
+    h: torch.Tensor,
+    next_h: torch.Tensor,
+    data: Batch,
+    nets: Nets,
+    std: float,
+    critic_optimizer: torch.optim.Optimizer,
+    encoder_optimizer: torch.optim.Optimizer,
+    args: Args,
+    passes=critic_passes,
+) -> dict[str, torch.Tensor]:
+    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self. The loss reaches the
+    encoder through h, which the encoder's pass outside the graph made, so the backward (through the compiled graph
+    and the encoder) and the optimizer steps run eagerly."""
+    qf_loss, metrics = passes(h, next_h, data, nets, std, args)
+    critic_optimizer.zero_grad(set_to_none=True)
+    encoder_optimizer.zero_grad(set_to_none=True)
+    qf_loss.backward()
+    critic_optimizer.step()
+    encoder_optimizer.step()
+    return metrics
+
+
+def actor_passes(
+    h: torch.Tensor, data: Batch, mix: Batch | None, nets: Nets, std: float, args: Args
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The actor update's passes and its loss: under --compile, one graph (see update_critic)."""
+    # Actor-I: a'_t = mu(s_t) + clipped noise
+    set_mode(nets.actor, args.actor_modes[0])
+    pi = noisy_action(nets.actor(h), std, args.stddev_clip)
+    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
+    # batch statistics, their features taken with the encoder in E so that no encoder statistic moves.
+    # Critic parameters get no gradient from the actor's loss (update_actor turns their requires_grad off).
+    obs, actions = h, pi
+    if mix is not None:
+        set_mode(nets.encoder, "E")
+        with torch.no_grad():
+            mix_h = nets.encoder(random_shift(mix.obs))
+        obs, actions = torch.cat([h, mix_h]), torch.cat([pi, mix.actions])
+    set_mode(nets.critic, args.critic_modes[0])
+    x = nets.critic.head_input(obs, actions)
+    q_pi = nets.critic.heads_q(x)[:, : len(pi)].min(0).values
+    nets.critic.critic_i_batch = x.detach()
+    actor_loss = -q_pi.mean()
+    return actor_loss, {
+        "losses/actor_loss": actor_loss.detach(),
+        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
+        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
+        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
+    }
+
+
+def update_actor(
+    h: torch.Tensor,
+    data: Batch,
+    mix: Batch | None,
+    nets: Nets,
+    std: float,
+    actor_optimizer: torch.optim.Optimizer,
+    args: Args,
+    passes=actor_passes,
+) -> dict[str, torch.Tensor]:
+    """One actor step, the optimizer eager after `passes` as in update_critic. h: the features of s_t from the critic
+    update, detached (DrQ-v2 trains the encoder only through the critic)."""
+    nets.critic.requires_grad_(False)  # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
+    actor_loss, metrics = passes(h, data, mix, nets, std, args)
+    nets.critic.requires_grad_(True)
+    actor_optimizer.zero_grad(set_to_none=True)
+    actor_loss.backward()
+    actor_optimizer.step()
+    return metrics
+
+
+def update(
+    data: Batch,
+    mix: Batch | None,
+    nets: Nets,
+    std: float,
+    optimizers: dict[str, torch.optim.Optimizer],
+    args: Args,
+    passes: tuple = (encode, critic_passes, actor_passes),
+) -> dict[str, torch.Tensor]:
+    """One DrQ-v2 update: encode, critic update, actor update, target update. `passes`: the encoder's pass and the two
+    steps' passes, each torch.compile'd under --compile."""
+    h, next_h = passes[0](nets.encoder, data)
+    metrics = update_critic(h, next_h, data, nets, std, optimizers["critic"], optimizers["encoder"], args, passes[1])
+    metrics |= update_actor(h.detach(), data, mix, nets, std, optimizers["actor"], args, passes[2])
+    update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
+    return metrics
+
+
+def compile_passes(passes, backend: str = "inductor"):
+    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with BatchRenorm's
+    host-side count of training forwards read as an integer input rather than a constant to recompile on. (The tests
+    compile with backend="aot_eager": dynamo's guards and graph breaks do not depend on the backend.)"""
+    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
+    options = {"fallback_random": True} if backend == "inductor" else None
+    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)(compiled)
+
+
+def obs_tensor(obs: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(obs).to(device)[None]
+
+
+@torch.no_grad()
+def evaluate(
+    nets: Nets, env: PixelEnv, args: Args, device: torch.device, stop: "StopSignals | None" = None, video_path: str | None = None
+) -> dict[str, float]:
+    """Deterministic episodes (the mean action), every network in E mode; then the normalized Q bias over every
+    state of the episodes, with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end.
+
+    The critic sees each s_t randomly shifted, as the authors' cal_est_bias feeds it (self.aug before the encoder):
+    it is trained only on shifted frames, so Q(shifted s_t, a_t) is the Q it learned; the action is the one taken
+    on the unshifted s_t. The encoder runs in E (no statistic moves) where the authors leave it in train mode."""
+    set_mode(nets.encoder, "E")
+    set_mode(nets.actor, "E")
+    episode_returns, head_inputs, all_g, video = [], [], [], []
+    for episode in range(args.eval_episodes):
+        obs = env.reset()
+        observations, actions, rewards, done = [], [], [], False
+        while not done:
+            if video_path and episode == 0:
+                video.append(env.frame.transpose(1, 2, 0))
+            observations.append(obs_tensor(obs, device))
+            actions.append(nets.actor(nets.encoder(observations[-1])))
+            obs, reward, _, done = env.step(actions[-1][0].cpu().numpy())
+            rewards.append(reward)
+        episode_returns.append(sum(rewards))
+        all_g.append(discounted_returns(rewards, args.gamma))
+        for o, a in zip(torch.cat(observations).split(256), torch.cat(actions).split(256), strict=True):
+            head_inputs.append(nets.critic.head_input(nets.encoder(random_shift(o)), a))
+        if stop is not None and stop.received:
+            break
+    if video:
+        imageio.mimsave(video_path, video, fps=30, macro_block_size=1)
+    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
+    if args.critic_modes[0] == "E" or nets.critic.critic_i_batch is not None:  # in T, Critic-I must have run once
+        q = nets.critic.critic_i_q(torch.cat(head_inputs), args.critic_modes[0])
+        metrics |= q_bias(q.cpu().numpy(), np.concatenate(all_g))
+    return metrics
+
+
+def main(args: Args) -> dict:
+    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
+    show_warnings_once()
+    args, ckpt = resume_args(args)
+    check_args(args)
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        print(
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            file=sys.stderr,
+        )
+    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
+    run_name = os.path.basename(run_dir)
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            save_code=True,
+        )
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
+    if not ckpt:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+
+    env = PixelEnv(args.env_id, args.seed, args.frame_stack, args.action_repeat)
+    # the evaluation env is seeded seed + 10_000, apart from training's, where DrQ-v2's train.py and the authors' seed
+    # it with cfg.seed, as the training env. Kept: another seed would change every archived evaluation
+    eval_env = PixelEnv(args.env_id, args.seed + 10_000, args.frame_stack, args.action_repeat)
+    video_dir = os.path.join(run_dir, "videos")
+    if args.capture_video:
+        os.makedirs(video_dir, exist_ok=True)
+
+    nets = make_nets(env.obs_shape, env.act_dim, args, device)
+    optimizers = {
+        "encoder": make_optimizer(nets.encoder.parameters(), args, args.q_lr),
+        "actor": make_optimizer(nets.actor.parameters(), args, args.policy_lr),
+        "critic": make_optimizer(nets.critic.parameters(), args, args.q_lr),
+    }
+    frame_shape = (3, *env.obs_shape[1:])
+    storage = buffer_device(args.buffer_size * math.prod(frame_shape), device)  # frames on the GPU when they fit there
+    rb = FrameReplayBuffer(args.buffer_size, frame_shape, env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed, storage)
+    # the update's passes: eager, or under --compile the encoder's pass and each step's passes and loss as a graph
+    update_passes = (encode, critic_passes, actor_passes)
+    if args.compile:
+        update_passes = tuple(compile_passes(passes) for passes in update_passes)
+
+    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+    start_time, update_start, eval_time = time.time(), None, 0.0
+    metrics: dict[str, torch.Tensor] = {}
+    agent_steps = args.total_timesteps // args.action_repeat
+    seed_steps = args.learning_starts // args.action_repeat
+    next_log, next_eval = 0, args.eval_freq
+    objects = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers.items()}
+    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
+    start_step, eval_due = 0, False
+    if ckpt:
+        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env, rb))
+        summary, metrics, next_log, next_eval = loop["summary"], loop["metrics"], loop["next_log"], loop["next_eval"]
+        start_step = summary["steps"] // args.action_repeat
+        start_time, update_start, eval_time = restore_clock(loop["clock"])
+        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
+    progress = Progress(args.total_timesteps, summary["steps"], unit="frame")
+    begun = f"resumed {ckpt['path']} at frame {summary['steps']}" if ckpt else f"run {run_dir}"
+    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
+    progress.write(describe_memory(rb))
+    obs = env.reset()  # on resume, the env's RNG goes on as saved; its episode does not
+    rb.add_first(env.frame)
+    episode_return, episode_frames = 0.0, 0
+
+    def checkpoint() -> str:
+        clock = clock_state(start_time, update_start, eval_time)
+        loop = {"summary": summary, "metrics": metrics, "next_log": next_log, "next_eval": next_eval, "clock": clock, "eval_due": eval_due}
+        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env, rb), loop)
+
+    def evaluation() -> bool:
+        """Evaluate at the current frame and log it; False when a stop signal cut it short (then nothing is logged
+        and the resumed run evaluates again)."""
+        nonlocal eval_time
+        t = time.time()
+        video_path = os.path.join(video_dir, f"eval_{summary['steps']}.mp4") if args.capture_video else None
+        result = evaluate(nets, eval_env, args, device, stop, video_path)
+        eval_time += (time.time() - t) if update_start else 0.0
+        if stop.received:
+            return False
+        for k, v in result.items():
+            writer.add_scalar(k, v, summary["steps"] - args.action_repeat)
+        ret = result["eval/episodic_return"]
+        summary["final_eval_return"] = ret
+        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
+        progress.write(
+            f"frame {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
+        )
+        return True
+
+    stop = StopSignals()
     try:
-        from dm_control import manipulation, suite
-    except (ImportError, OSError, RuntimeError, AttributeError) as e:
-        raise ConfigError(GL_HELP.format(error=f"{type(e).__name__}: {e}")) from e
-    return suite, manipulation
+        if eval_due:
+            eval_due = not evaluation()
+        for step in range(start_step, agent_steps):
+            frames = step * args.action_repeat
+            std = schedule(args.stddev_schedule, step)  # DrQ-v2 reads its schedules in agent steps, not frames
+            # ALGO LOGIC: put action logic here (acting never updates running statistics)
+            if step < seed_steps:
+                action = np.random.uniform(-1.0, 1.0, env.act_dim).astype(np.float32)
+            else:
+                set_mode(nets.encoder, "E")
+                set_mode(nets.actor, "E")
+                with torch.no_grad():
+                    action = noisy_action(nets.actor(nets.encoder(obs_tensor(obs, device))), std, None)[0].cpu().numpy()
+
+            obs, reward, discount, last = env.step(action)
+            rb.add(env.frame, action, reward, discount, last)
+            episode_return += reward
+            episode_frames += args.action_repeat
+            if last:
+                writer.add_scalar("charts/episodic_return", episode_return, frames)
+                writer.add_scalar("charts/episodic_length", episode_frames, frames)
+                progress.last_return = episode_return
+                obs = env.reset()
+                rb.add_first(env.frame)
+                episode_return, episode_frames = 0.0, 0
+
+            # ALGO LOGIC: training
+            if step >= seed_steps and step % args.update_every_steps == 0:
+                if update_start is None:
+                    update_start = time.time()
+                data = rb.sample(args.batch_size, device)
+                mix = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
+                metrics |= update(data, mix, nets, std, optimizers, args, update_passes)
+                summary["updates"] += 1
+
+                if frames >= next_log or step + args.update_every_steps >= agent_steps:
+                    next_log = frames + args.log_freq
+                    values = {k: v.item() for k, v in metrics.items()}
+                    for k, v in values.items():
+                        writer.add_scalar(k, v, frames)
+                    writer.add_scalar("charts/stddev", std, frames)
+                    writer.add_scalar("charts/SPS", int((frames + args.action_repeat) / (time.time() - start_time)), frames)
+                    if not all(math.isfinite(v) for v in values.values()):
+                        summary["steps"] = frames + args.action_repeat
+                        summary["status"] = "diverged"
+                        print(f"diverged at step {frames + args.action_repeat}: a loss or Q value is not finite", file=sys.stderr)
+                        break
+
+            summary["steps"] = frames + args.action_repeat
+            progress.step(summary["steps"])
+            if summary["steps"] >= next_eval or step == agent_steps - 1:
+                next_eval = summary["steps"] + args.eval_freq
+                eval_due = not evaluation()
+            # this step's frames passed a multiple of --checkpoint-freq
+            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq < args.action_repeat and step < agent_steps - 1
+            stopping = stop.received  # read once: a signal arriving now is handled after the next step
+            if stopping or due:
+                path = checkpoint()
+            if stopping:
+                summary["status"] = "interrupted"
+                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
+                break
+        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
+            if args.checkpoint_freq or eval_due:
+                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
+            if summary["status"] == "running":
+                summary["status"] = "interrupted" if eval_due else "completed"
+    except KeyboardInterrupt:
+        summary["status"] = "interrupted"
+    finally:
+        stop.restore()
+        now = time.time()
+        summary["wall_time_s"] = now - start_time
+        update_time = now - update_start - eval_time if update_start else 0.0
+        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=2)
+        if args.save_model:
+            torch.save({name: net.state_dict() for name, net in nets._asdict().items()}, os.path.join(run_dir, "model.pt"))
+        env.close()
+        eval_env.close()
+        writer.close()
+    summary["run_dir"] = run_dir
+    return summary
 
 
-def check_rendering() -> None:
-    """A backend that imports may still fail to render (no display, no EGL device): render an empty world."""
-    import mujoco
-    from dm_control.mujoco import Physics
-
-    try:
-        Physics.from_xml_string("<mujoco/>").render(8, 8)
-    except (OSError, RuntimeError, AttributeError, mujoco.FatalError) as e:
-        raise ConfigError(GL_HELP.format(error=f"{type(e).__name__}: {e}")) from e
+GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
 
 
-def dmc_tasks() -> dict[str, tuple[str, str]]:
-    """--env-id -> (domain, task): every suite task as domain_task (suite.ALL_TASKS, as DrQ-v2 accepts: the
-    BENCHMARKING set plus the extra quadruped, dog, ... tasks; ball_in_cup_catch also as DrQ-v2's cup_catch),
-    and the manipulation task reach_duplo (dm_control's reach_duplo_vision)."""
-    suite, _ = import_dm_control()
-    tasks = {f"{domain}_{task}": (domain, task) for domain, task in suite.ALL_TASKS}
-    tasks["cup_catch"] = ("ball_in_cup", "catch")
-    tasks["reach_duplo"] = ("manipulation", "reach_duplo_vision")
-    return tasks
+def buffer_device(nbytes: int, device: torch.device, mem_get_info=None) -> torch.device:
+    """Where a replay buffer's `nbytes` of frames live: on the training device when it is a GPU with GPU_BUFFER_SHARE
+    of its free memory to spare for them (batches are then gathered there), else in host memory (batches are gathered
+    there and copied over). `mem_get_info` stands in for torch.cuda.mem_get_info in tests."""
+    if device.type != "cuda":
+        return torch.device("cpu")
+    free, _ = (mem_get_info or torch.cuda.mem_get_info)(device)
+    return device if nbytes <= GPU_BUFFER_SHARE * free else torch.device("cpu")
+
+
+def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """x on `device` without making the host wait: from host memory to a GPU through pinned (page-locked) memory and a
+    non-blocking copy; a tensor already on `device` as it is."""
+    if x.device.type != "cpu" or device.type == "cpu":
+        return x.to(device)
+    staged = torch.empty(x.shape, dtype=x.dtype, pin_memory=device.type == "cuda")
+    return staged.copy_(x).to(device, non_blocking=True)
+
+
+class FrameReplayBuffer:
+    """Each frame stored once, as uint8, in a ring of `capacity` slots; frame stacks and n-step targets
+    are rebuilt by index at sampling time, never across an episode boundary.
+
+    Slot of frame j (a running count of frames written) is j % capacity. Frame j is either the first of
+    its episode (a reset) or the result of transition j, whose action, reward and env discount are kept
+    in the same slot. Transition j starts from the stack ending at frame j - 1 and spans up to n steps,
+    cut short where its episode ends: an env discount of 0 (termination) stops the bootstrap, a time
+    limit (truncation, how every DMC episode ends) bootstraps from the real last frame. Transitions of
+    the episode still being collected are sampled only once their whole n-step window is written.
+
+    Three differences from DrQ-v2's replay_buffer.py. Two are where an episode ends: DrQ-v2 samples only full n-step
+    windows, so an episode's last n - 1 transitions are never trained on (here their windows are cut short and
+    bootstrap with gamma^k); and its ExtendedTimeStepWrapper stores `discount or 1.0`, which turns a termination's
+    discount 0 into 1 (here a termination stops the bootstrap). The suite tasks (but lqr) and reach_duplo never terminate,
+    so only the first of these shows there. The third: DrQ-v2 stores an episode only when it ends (ReplayBufferStorage
+    writes it as one file, which the loader's workers fetch every 1000 samples), so it never samples the episode still
+    being collected; here its transitions are sampled as soon as their n-step window is written, as a ring of frames
+    has no episode files to wait for (one episode's worth of the buffer, a large share of it only early in training).
+
+    The frames are a uint8 tensor on `storage` (the training GPU when they fit there, see buffer_device; else host
+    memory); the rest (about 0.3% of the bytes) stays in numpy on the host, where sampling and the index arithmetic
+    run as above. A batch is then one copy of frame indices to the frames' device and one gather there; from host
+    memory to a GPU, the gather writes into pinned memory and the copy does not block.
+    """
+
+    def __init__(
+        self,
+        capacity: int,
+        frame_shape: tuple[int, ...],
+        act_dim: int,
+        frame_stack: int,
+        n_step: int,
+        gamma: float,
+        seed: int,
+        storage: torch.device | None = None,
+    ):
+        self.capacity, self.frame_stack, self.n_step, self.gamma = capacity, frame_stack, n_step, gamma
+        self.frames = torch.empty((capacity, *frame_shape), dtype=torch.uint8, device="cpu" if storage is None else storage)
+        self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.env_discounts = np.ones(capacity, dtype=np.float32)
+        self.episode_start = np.zeros(capacity, dtype=np.int64)  # frame count of the slot's episode's first frame
+        self.written = 0  # frames written so far; the next frame's count
+        self.open_episode = -1  # first frame of the episode still being collected, -1 if none
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.frames, self.actions, self.rewards, self.env_discounts, self.episode_start))
+
+    def _write(self, frame: np.ndarray, action: np.ndarray, reward: float, discount: float, start: int) -> None:
+        i = self.written % self.capacity
+        self.frames[i].copy_(torch.as_tensor(frame), non_blocking=True)  # to a GPU: staged by the driver, no wait
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.env_discounts[i] = discount
+        self.episode_start[i] = start
+        self.written += 1
+
+    def add_first(self, frame: np.ndarray) -> None:
+        """The first frame of a new episode (the reset observation)."""
+        self.open_episode = self.written
+        self._write(frame, 0.0, 0.0, 1.0, self.written)
+
+    def add(self, frame: np.ndarray, action: np.ndarray, reward: float, discount: float, last: bool) -> None:
+        """One transition: the action taken, its reward and env discount, and the frame it led to."""
+        self._write(frame, action, reward, discount, self.open_episode)
+        if last:
+            self.open_episode = -1
+
+    def valid(self, j: np.ndarray) -> np.ndarray:
+        """Which transitions j (frame counts) can be sampled."""
+        oldest = max(0, self.written - self.capacity)
+        in_ring = (j >= oldest) & (j < self.written)
+        start = self.episode_start[j % self.capacity]
+        ok = in_ring & (start != j)
+        ok &= np.maximum(start, j - self.frame_stack) >= oldest  # the stack of s_t is still in the ring
+        open_window = (start == self.open_episode) & (j + self.n_step - 1 >= self.written)
+        return ok & ~open_window
+
+    def _stack(self, end: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """The slots [len(end), frame_stack] of the stacks ending at frame counts `end`, repeating the episode's first frame."""
+        offsets = np.arange(self.frame_stack - 1, -1, -1)
+        return np.maximum(end[:, None] - offsets, start[:, None]) % self.capacity
+
+    def indices(self, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The host's part of gathering valid transitions j: the frame slots [2, len(j), frame_stack] of their obs and
+        next-obs stacks, and [len(j), act_dim + 2] float32 rows of (action, n-step reward, bootstrap discount)."""
+        slots = j % self.capacity
+        start = self.episode_start[slots]
+        reward = np.zeros(len(j), dtype=np.float32)
+        discount = np.ones(len(j), dtype=np.float32)
+        last = j.copy()
+        alive = np.ones(len(j), dtype=bool)
+        for k in range(self.n_step):
+            step = j + k
+            if k > 0:
+                alive &= (step < self.written) & (self.episode_start[step % self.capacity] == start)
+            s = step % self.capacity
+            reward += np.where(alive, discount * self.rewards[s], 0.0).astype(np.float32)
+            discount = np.where(alive, discount * self.env_discounts[s] * self.gamma, discount).astype(np.float32)
+            last = np.where(alive, step, last)
+        frame_slots = np.stack([self._stack(j - 1, start), self._stack(last, start)])
+        return frame_slots, np.concatenate([self.actions[slots], reward[:, None], discount[:, None]], 1)
+
+    def gather(self, j: np.ndarray, device: torch.device | None = None) -> Batch:
+        """(obs, action, n-step reward, bootstrap discount, next obs) of valid transitions j, on `device` (default:
+        the frames' device). No step waits for the device."""
+        device = self.frames.device if device is None else device
+        frame_slots, values = self.indices(j)
+        idx = to_device(torch.from_numpy(frame_slots.reshape(-1)), self.frames.device)
+        pinned = self.frames.device.type == "cpu" and device.type == "cuda"  # a host gather bound for a GPU
+        stacks = torch.empty((len(idx), *self.frames.shape[1:]), dtype=torch.uint8, device=self.frames.device, pin_memory=pinned)
+        torch.index_select(self.frames, 0, idx, out=stacks)
+        obs, next_obs = stacks.to(device, non_blocking=True).view(2, len(j), -1, *self.frames.shape[2:])
+        values = to_device(torch.from_numpy(values), device)
+        act_dim = self.actions.shape[1]
+        return Batch(obs, values[:, :act_dim], values[:, act_dim], values[:, act_dim + 1], next_obs)
+
+    def state_dict(self) -> dict:
+        """The written slots only, as tensors (torch.save writes those without pickling), and the counters;
+        the sampling RNG is saved with the other RNGs."""
+        n = min(self.written, self.capacity)
+        arrays = ("frames", "actions", "rewards", "env_discounts", "episode_start")
+        return {k: filled_part(getattr(self, k), n) for k in arrays} | {"written": self.written, "open_episode": self.open_episode}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.written, self.open_episode = state["written"], state["open_episode"]
+        self.frames[: len(state["frames"])] = state["frames"]
+        for k in ("actions", "rewards", "env_discounts", "episode_start"):
+            getattr(self, k)[: len(state[k])] = state[k].numpy()
+
+    def sample(self, n: int, device: torch.device) -> Batch:
+        """n transitions drawn uniformly from the valid ones (rejection sampling over the ring)."""
+        oldest = max(0, self.written - self.capacity)
+        j = self.rng.integers(oldest, self.written, n)
+        for _ in range(100):
+            bad = ~self.valid(j)
+            if not bad.any():
+                break
+            j[bad] = self.rng.integers(oldest, self.written, int(bad.sum()))
+        else:
+            raise RuntimeError("the replay buffer holds too few complete transitions to sample from")
+        return self.gather(j, device)
+
+
+def describe_memory(rb: FrameReplayBuffer) -> str:
+    frame_bytes = rb.frames[0].nbytes
+    per_slot = rb.nbytes / rb.capacity
+    on_host = rb.frames.device.type == "cpu"
+    where = "in host memory, committed as the buffer fills" if on_host else f"on {rb.frames.device}, allocated at once"
+    return (
+        f"replay buffer: {rb.capacity} frames x {per_slot:.0f} B = {rb.nbytes / 2**30:.2f} GiB at capacity "
+        f"({per_slot / frame_bytes:.3f}x one {'x'.join(map(str, rb.frames.shape[1:]))} uint8 frame per slot; "
+        f"frames {where})"
+    )
+
+
+class ConfigError(ValueError):
+    """A bad command-line value; its message is one sentence for the user."""
 
 
 def check_args(args: Args) -> None:
@@ -331,63 +1066,28 @@ def check_args(args: Args) -> None:
     check_rendering()
 
 
-class PixelEnv:
-    """DrQ-v2's pixel pipeline: each action repeated `action_repeat` times (rewards summed, discounts
-    multiplied), actions in [-1, 1] rescaled to the task's bounds, one 84x84 frame rendered per agent
-    step (camera 2 for quadruped, 0 otherwise; reach_duplo's own front_close camera) and the last
-    `frame_stack` frames stacked channel-first; a new episode's stack repeats its first frame."""
+GL_HELP = (
+    "no OpenGL backend could render ({error}): on a headless Linux machine set MUJOCO_GL=egl "
+    "(system package libegl1, with a GPU driver or Mesa) or MUJOCO_GL=osmesa (system package libosmesa6)."
+)
 
-    def __init__(self, env_id: str, seed: int, frame_stack: int, action_repeat: int):
-        suite, manipulation = import_dm_control()
-        domain, task = dmc_tasks()[env_id]
-        # self.random: the RNG that draws the episodes, which a checkpoint saves; a composer task (reach_duplo) has no
-        # task.random, its episodes are drawn from the environment's random_state
-        if domain == "manipulation":
-            self.env, self.camera = manipulation.load(task, seed=seed), None
-            self.random: np.random.RandomState = self.env.random_state
-        else:
-            self.env = suite.load(domain, task, task_kwargs={"random": seed}, visualize_reward=False)
-            self.camera = 2 if domain == "quadruped" else 0
-            self.random = self.env.task.random
-        spec = self.env.action_spec()
-        self.low, self.high = spec.minimum.astype(np.float64), spec.maximum.astype(np.float64)
-        self.act_dim = int(np.prod(spec.shape))
-        self.action_repeat = action_repeat
-        self.frames: deque[np.ndarray] = deque(maxlen=frame_stack)
-        self.obs_shape = (3 * frame_stack, IMAGE_SIZE, IMAGE_SIZE)
 
-    def _frame(self, time_step) -> np.ndarray:
-        if self.camera is None:
-            pixels = time_step.observation["front_close"][0]
-        else:
-            pixels = self.env.physics.render(IMAGE_SIZE, IMAGE_SIZE, camera_id=self.camera)
-        return np.ascontiguousarray(pixels.transpose(2, 0, 1))
+def check_rendering() -> None:
+    """A backend that imports may still fail to render (no display, no EGL device): render an empty world."""
+    import mujoco
+    from dm_control.mujoco import Physics
 
-    def reset(self) -> np.ndarray:
-        frame = self._frame(self.env.reset())
-        for _ in range(self.frames.maxlen):
-            self.frames.append(frame)
-        return np.concatenate(self.frames)
+    try:
+        Physics.from_xml_string("<mujoco/>").render(8, 8)
+    except (OSError, RuntimeError, AttributeError, mujoco.FatalError) as e:
+        raise ConfigError(GL_HELP.format(error=f"{type(e).__name__}: {e}")) from e
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, float, bool]:
-        """One agent step: (stacked obs, summed reward, product of discounts, episode over)."""
-        action = self.low + (np.asarray(action, dtype=np.float64) + 1.0) * 0.5 * (self.high - self.low)
-        reward, discount = 0.0, 1.0
-        for _ in range(self.action_repeat):
-            time_step = self.env.step(action)
-            reward += (time_step.reward or 0.0) * discount
-            discount *= time_step.discount
-            if time_step.last():
-                break
-        self.frames.append(self._frame(time_step))
-        return np.concatenate(self.frames), reward, discount, time_step.last()
 
-    @property
-    def frame(self) -> np.ndarray:
-        return self.frames[-1]
+def package_versions() -> dict[str, str]:
+    return {name: version(name) for name in ("torch", "dm_control", "mujoco", "numpy", "tyro", "tensorboard")}
 
-    def close(self) -> None:
-        self.env.close()
+
+# ---- everything below is pasted verbatim in every script ----
 
 
 # ---- pasted block: norm layers, networks, mode control (identical in every script) ----
@@ -992,703 +1692,6 @@ class Progress:
 
 
 # ---- end of pasted block: run setup and console ----
-
-
-@torch.no_grad()
-def weight_init(module: nn.Module) -> None:
-    """DrQ-v2's initialization: orthogonal weights (ReLU gain for convs), zero biases; each member of an
-    ensemble is initialized as its own Linear would be."""
-    if isinstance(module, nn.Linear):
-        nn.init.orthogonal_(module.weight)
-        module.bias.zero_()
-    elif isinstance(module, nn.Conv2d):
-        nn.init.orthogonal_(module.weight, nn.init.calculate_gain("relu"))
-        module.bias.zero_()
-    elif isinstance(module, EnsembleLinear):
-        for weight in module.weight:
-            nn.init.orthogonal_(weight)
-        module.bias.zero_()
-
-
-def random_shift(obs: torch.Tensor, pad: int = 4) -> torch.Tensor:
-    """DrQ-v2's augmentation: replicate-pad by `pad` pixels, then crop back at a random integer offset per
-    sample, in [0, 2 * pad] along each axis. DrQ-v2 takes the same crops with grid_sample; gathering
-    clamped indices of the unpadded image is the same operation, exact, and works on uint8."""
-    n, _, h, w = obs.shape
-    shift = torch.randint(0, 2 * pad + 1, (2, n, 1), device=obs.device) - pad
-    rows = (shift[0] + torch.arange(h, device=obs.device)).clamp(0, h - 1)[:, :, None]
-    cols = (shift[1] + torch.arange(w, device=obs.device)).clamp(0, w - 1)[:, None, :]
-    return obs[torch.arange(n, device=obs.device)[:, None, None], :, rows, cols].permute(0, 3, 1, 2)
-
-
-class Encoder(nn.Module):
-    """DrQ-v2's encoder: obs / 255 - 0.5, then 4 convs of 32 channels (3x3, strides 2, 1, 1, 1) with ReLU.
-    With --encoder-norm bn a BatchNorm2d follows each conv."""
-
-    def __init__(self, obs_shape: tuple[int, int, int], norm: str = "none"):
-        super().__init__()
-        layers: list[nn.Module] = []
-        channels = obs_shape[0]
-        for stride in (2, 1, 1, 1):
-            layers.append(nn.Conv2d(channels, 32, 3, stride=stride))
-            if norm == "bn":
-                layers.append(nn.BatchNorm2d(32))
-            layers.append(nn.ReLU())
-            channels = 32
-        self.convnet = nn.Sequential(*layers)
-        side = (obs_shape[1] - 3) // 2 + 1 - 6
-        self.repr_dim = 32 * side * side
-        self.apply(weight_init)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.convnet(obs.float() / 255.0 - 0.5).flatten(1)
-
-
-def trunk(repr_dim: int, feature_dim: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(repr_dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
-
-
-class Actor(nn.Module):
-    """Deterministic policy mu(s) = tanh(policy(trunk(h))); exploration noise is added outside."""
-
-    def __init__(self, repr_dim: int, act_dim: int, feature_dim: int, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        self.trunk = trunk(repr_dim, feature_dim)
-        self.policy = MLP(feature_dim, hidden, act_dim, norm)
-        self.apply(weight_init)
-
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.policy(self.trunk(h))[0])
-
-
-class Critic(nn.Module):
-    """Q1 and Q2 over one trunk, as DrQ-v2: (h, a) -> [2, B]; the heads are one ensemble of two MLPs, and the
-    trunk (Linear -> LayerNorm -> Tanh) has no batch norm, so only the heads' modes matter."""
-
-    def __init__(self, repr_dim: int, act_dim: int, feature_dim: int, hidden: tuple[int, ...], norm: NormConfig):
-        super().__init__()
-        self.trunk = trunk(repr_dim, feature_dim)
-        self.heads = MLP(feature_dim + act_dim, hidden, 1, norm, members=2)
-        self.apply(weight_init)
-        self.critic_i_batch: torch.Tensor | None = None  # the heads' input in the last Critic-I pass, for the Q bias
-
-    def forward(self, h: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.heads_q(self.head_input(h, actions))
-
-    def head_input(self, h: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """[trunk(h), a], the input of the Q heads."""
-        return torch.cat([self.trunk(h), actions], dim=1)
-
-    def heads_q(self, x: torch.Tensor) -> torch.Tensor:
-        return self.heads(x)[..., 0]
-
-    def critic_i_q(self, x: torch.Tensor, letter: str) -> torch.Tensor:
-        """min_k Q_k from the heads' input x as Critic-I computes it, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
-        if letter == "T":
-            return self.heads.with_batch_stats(x, self.critic_i_batch)[..., 0].min(0).values
-        set_mode(self, "E")
-        return self.heads_q(x).min(0).values
-
-
-def noisy_action(mu: torch.Tensor, std: float, clip: float | None) -> torch.Tensor:
-    """DrQ-v2's TruncatedNormal sample: mu + N(0, std^2) noise (clipped to [-clip, clip] in updates),
-    then clamped into (-1, 1) with a straight-through gradient."""
-    noise = torch.randn_like(mu) * std
-    if clip is not None:
-        noise = noise.clamp(-clip, clip)
-    x = mu + noise
-    return x - x.detach() + x.detach().clamp(-1.0 + 1e-6, 1.0 - 1e-6)
-
-
-class Batch(NamedTuple):
-    obs: torch.Tensor  # uint8 [B, 3 * frame_stack, H, W]
-    actions: torch.Tensor
-    rewards: torch.Tensor  # n-step discounted reward sum
-    discounts: torch.Tensor  # product of gamma * env discount over the window: the bootstrap weight
-    next_obs: torch.Tensor
-
-
-GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
-
-
-def buffer_device(nbytes: int, device: torch.device, mem_get_info=None) -> torch.device:
-    """Where a replay buffer's `nbytes` of frames live: on the training device when it is a GPU with GPU_BUFFER_SHARE
-    of its free memory to spare for them (batches are then gathered there), else in host memory (batches are gathered
-    there and copied over). `mem_get_info` stands in for torch.cuda.mem_get_info in tests."""
-    if device.type != "cuda":
-        return torch.device("cpu")
-    free, _ = (mem_get_info or torch.cuda.mem_get_info)(device)
-    return device if nbytes <= GPU_BUFFER_SHARE * free else torch.device("cpu")
-
-
-def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
-    """x on `device` without making the host wait: from host memory to a GPU through pinned (page-locked) memory and a
-    non-blocking copy; a tensor already on `device` as it is."""
-    if x.device.type != "cpu" or device.type == "cpu":
-        return x.to(device)
-    staged = torch.empty(x.shape, dtype=x.dtype, pin_memory=device.type == "cuda")
-    return staged.copy_(x).to(device, non_blocking=True)
-
-
-class FrameReplayBuffer:
-    """Each frame stored once, as uint8, in a ring of `capacity` slots; frame stacks and n-step targets
-    are rebuilt by index at sampling time, never across an episode boundary.
-
-    Slot of frame j (a running count of frames written) is j % capacity. Frame j is either the first of
-    its episode (a reset) or the result of transition j, whose action, reward and env discount are kept
-    in the same slot. Transition j starts from the stack ending at frame j - 1 and spans up to n steps,
-    cut short where its episode ends: an env discount of 0 (termination) stops the bootstrap, a time
-    limit (truncation, how every DMC episode ends) bootstraps from the real last frame. Transitions of
-    the episode still being collected are sampled only once their whole n-step window is written.
-
-    Three differences from DrQ-v2's replay_buffer.py. Two are where an episode ends: DrQ-v2 samples only full n-step
-    windows, so an episode's last n - 1 transitions are never trained on (here their windows are cut short and
-    bootstrap with gamma^k); and its ExtendedTimeStepWrapper stores `discount or 1.0`, which turns a termination's
-    discount 0 into 1 (here a termination stops the bootstrap). The suite tasks (but lqr) and reach_duplo never terminate,
-    so only the first of these shows there. The third: DrQ-v2 stores an episode only when it ends (ReplayBufferStorage
-    writes it as one file, which the loader's workers fetch every 1000 samples), so it never samples the episode still
-    being collected; here its transitions are sampled as soon as their n-step window is written, as a ring of frames
-    has no episode files to wait for (one episode's worth of the buffer, a large share of it only early in training).
-
-    The frames are a uint8 tensor on `storage` (the training GPU when they fit there, see buffer_device; else host
-    memory); the rest (about 0.3% of the bytes) stays in numpy on the host, where sampling and the index arithmetic
-    run as above. A batch is then one copy of frame indices to the frames' device and one gather there; from host
-    memory to a GPU, the gather writes into pinned memory and the copy does not block.
-    """
-
-    def __init__(
-        self,
-        capacity: int,
-        frame_shape: tuple[int, ...],
-        act_dim: int,
-        frame_stack: int,
-        n_step: int,
-        gamma: float,
-        seed: int,
-        storage: torch.device | None = None,
-    ):
-        self.capacity, self.frame_stack, self.n_step, self.gamma = capacity, frame_stack, n_step, gamma
-        self.frames = torch.empty((capacity, *frame_shape), dtype=torch.uint8, device="cpu" if storage is None else storage)
-        self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
-        self.rewards = np.zeros(capacity, dtype=np.float32)
-        self.env_discounts = np.ones(capacity, dtype=np.float32)
-        self.episode_start = np.zeros(capacity, dtype=np.int64)  # frame count of the slot's episode's first frame
-        self.written = 0  # frames written so far; the next frame's count
-        self.open_episode = -1  # first frame of the episode still being collected, -1 if none
-        self.rng = np.random.default_rng(seed)
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.frames, self.actions, self.rewards, self.env_discounts, self.episode_start))
-
-    def _write(self, frame: np.ndarray, action: np.ndarray, reward: float, discount: float, start: int) -> None:
-        i = self.written % self.capacity
-        self.frames[i].copy_(torch.as_tensor(frame), non_blocking=True)  # to a GPU: staged by the driver, no wait
-        self.actions[i] = action
-        self.rewards[i] = reward
-        self.env_discounts[i] = discount
-        self.episode_start[i] = start
-        self.written += 1
-
-    def add_first(self, frame: np.ndarray) -> None:
-        """The first frame of a new episode (the reset observation)."""
-        self.open_episode = self.written
-        self._write(frame, 0.0, 0.0, 1.0, self.written)
-
-    def add(self, frame: np.ndarray, action: np.ndarray, reward: float, discount: float, last: bool) -> None:
-        """One transition: the action taken, its reward and env discount, and the frame it led to."""
-        self._write(frame, action, reward, discount, self.open_episode)
-        if last:
-            self.open_episode = -1
-
-    def valid(self, j: np.ndarray) -> np.ndarray:
-        """Which transitions j (frame counts) can be sampled."""
-        oldest = max(0, self.written - self.capacity)
-        in_ring = (j >= oldest) & (j < self.written)
-        start = self.episode_start[j % self.capacity]
-        ok = in_ring & (start != j)
-        ok &= np.maximum(start, j - self.frame_stack) >= oldest  # the stack of s_t is still in the ring
-        open_window = (start == self.open_episode) & (j + self.n_step - 1 >= self.written)
-        return ok & ~open_window
-
-    def _stack(self, end: np.ndarray, start: np.ndarray) -> np.ndarray:
-        """The slots [len(end), frame_stack] of the stacks ending at frame counts `end`, repeating the episode's first frame."""
-        offsets = np.arange(self.frame_stack - 1, -1, -1)
-        return np.maximum(end[:, None] - offsets, start[:, None]) % self.capacity
-
-    def indices(self, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The host's part of gathering valid transitions j: the frame slots [2, len(j), frame_stack] of their obs and
-        next-obs stacks, and [len(j), act_dim + 2] float32 rows of (action, n-step reward, bootstrap discount)."""
-        slots = j % self.capacity
-        start = self.episode_start[slots]
-        reward = np.zeros(len(j), dtype=np.float32)
-        discount = np.ones(len(j), dtype=np.float32)
-        last = j.copy()
-        alive = np.ones(len(j), dtype=bool)
-        for k in range(self.n_step):
-            step = j + k
-            if k > 0:
-                alive &= (step < self.written) & (self.episode_start[step % self.capacity] == start)
-            s = step % self.capacity
-            reward += np.where(alive, discount * self.rewards[s], 0.0).astype(np.float32)
-            discount = np.where(alive, discount * self.env_discounts[s] * self.gamma, discount).astype(np.float32)
-            last = np.where(alive, step, last)
-        frame_slots = np.stack([self._stack(j - 1, start), self._stack(last, start)])
-        return frame_slots, np.concatenate([self.actions[slots], reward[:, None], discount[:, None]], 1)
-
-    def gather(self, j: np.ndarray, device: torch.device | None = None) -> Batch:
-        """(obs, action, n-step reward, bootstrap discount, next obs) of valid transitions j, on `device` (default:
-        the frames' device). No step waits for the device."""
-        device = self.frames.device if device is None else device
-        frame_slots, values = self.indices(j)
-        idx = to_device(torch.from_numpy(frame_slots.reshape(-1)), self.frames.device)
-        pinned = self.frames.device.type == "cpu" and device.type == "cuda"  # a host gather bound for a GPU
-        stacks = torch.empty((len(idx), *self.frames.shape[1:]), dtype=torch.uint8, device=self.frames.device, pin_memory=pinned)
-        torch.index_select(self.frames, 0, idx, out=stacks)
-        obs, next_obs = stacks.to(device, non_blocking=True).view(2, len(j), -1, *self.frames.shape[2:])
-        values = to_device(torch.from_numpy(values), device)
-        act_dim = self.actions.shape[1]
-        return Batch(obs, values[:, :act_dim], values[:, act_dim], values[:, act_dim + 1], next_obs)
-
-    def state_dict(self) -> dict:
-        """The written slots only, as tensors (torch.save writes those without pickling), and the counters;
-        the sampling RNG is saved with the other RNGs."""
-        n = min(self.written, self.capacity)
-        arrays = ("frames", "actions", "rewards", "env_discounts", "episode_start")
-        return {k: filled_part(getattr(self, k), n) for k in arrays} | {"written": self.written, "open_episode": self.open_episode}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.written, self.open_episode = state["written"], state["open_episode"]
-        self.frames[: len(state["frames"])] = state["frames"]
-        for k in ("actions", "rewards", "env_discounts", "episode_start"):
-            getattr(self, k)[: len(state[k])] = state[k].numpy()
-
-    def sample(self, n: int, device: torch.device) -> Batch:
-        """n transitions drawn uniformly from the valid ones (rejection sampling over the ring)."""
-        oldest = max(0, self.written - self.capacity)
-        j = self.rng.integers(oldest, self.written, n)
-        for _ in range(100):
-            bad = ~self.valid(j)
-            if not bad.any():
-                break
-            j[bad] = self.rng.integers(oldest, self.written, int(bad.sum()))
-        else:
-            raise RuntimeError("the replay buffer holds too few complete transitions to sample from")
-        return self.gather(j, device)
-
-
-def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
-    if args.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=lr)
-    return torch.optim.Adam(params, lr=lr)
-
-
-class Nets(NamedTuple):
-    encoder: Encoder
-    actor: Actor
-    critic: Critic
-    critic_target: Critic
-
-
-def encode(encoder: Encoder, data: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random shifts, then the encoder in T mode (as DrQ-v2 trains it): s_t with gradient (the critic
-    loss trains the encoder), s_{t+1} without."""
-    set_mode(encoder, "T")
-    h = encoder(random_shift(data.obs))
-    with torch.no_grad():
-        next_h = encoder(random_shift(data.next_obs))
-    return h, next_h
-
-
-def critic_passes(
-    h: torch.Tensor, next_h: torch.Tensor, data: Batch, nets: Nets, std: float, args: Args
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The critic update's passes and its loss: under --compile, one graph (see update_critic)."""
-    with torch.no_grad():
-        # Actor-II: target-policy smoothing, a_{t+1} = mu(s_{t+1}) + clipped noise
-        set_mode(nets.actor, args.actor_modes[1])
-        next_actions = noisy_action(nets.actor(next_h), std, args.stddev_clip)
-        # Critic-III: y = sum_k gamma^k r_{t+k} + gamma^n min_k Q_target_k(s_{t+n}, a_{t+n})
-        set_mode(nets.critic_target, args.critic_modes[2])
-        next_q = nets.critic_target(next_h, next_actions).min(0).values
-        target = data.rewards + data.discounts * next_q
-    # Critic-II: both critics regress on the buffer's (s_t, a_t); the encoder learns from this loss
-    set_mode(nets.critic, args.critic_modes[1])
-    q = nets.critic(h, data.actions)
-    qf_loss = (q - target).square().mean(1).sum()
-    return qf_loss, {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
-
-
-def update_critic(
-    h: torch.Tensor,
-    next_h: torch.Tensor,
-    data: Batch,
-    nets: Nets,
-    std: float,
-    critic_optimizer: torch.optim.Optimizer,
-    encoder_optimizer: torch.optim.Optimizer,
-    args: Args,
-    passes=critic_passes,
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self. The loss reaches the
-    encoder through h, which the encoder's pass outside the graph made, so the backward (through the compiled graph
-    and the encoder) and the optimizer steps run eagerly."""
-    qf_loss, metrics = passes(h, next_h, data, nets, std, args)
-    critic_optimizer.zero_grad(set_to_none=True)
-    encoder_optimizer.zero_grad(set_to_none=True)
-    qf_loss.backward()
-    critic_optimizer.step()
-    encoder_optimizer.step()
-    return metrics
-
-
-def actor_passes(
-    h: torch.Tensor, data: Batch, mix: Batch | None, nets: Nets, std: float, args: Args
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The actor update's passes and its loss: under --compile, one graph (see update_critic)."""
-    # Actor-I: a'_t = mu(s_t) + clipped noise
-    set_mode(nets.actor, args.actor_modes[0])
-    pi = noisy_action(nets.actor(h), std, args.stddev_clip)
-    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
-    # batch statistics, their features taken with the encoder in E so that no encoder statistic moves.
-    # Critic parameters get no gradient from the actor's loss (update_actor turns their requires_grad off).
-    obs, actions = h, pi
-    if mix is not None:
-        set_mode(nets.encoder, "E")
-        with torch.no_grad():
-            mix_h = nets.encoder(random_shift(mix.obs))
-        obs, actions = torch.cat([h, mix_h]), torch.cat([pi, mix.actions])
-    set_mode(nets.critic, args.critic_modes[0])
-    x = nets.critic.head_input(obs, actions)
-    q_pi = nets.critic.heads_q(x)[:, : len(pi)].min(0).values
-    nets.critic.critic_i_batch = x.detach()
-    actor_loss = -q_pi.mean()
-    return actor_loss, {
-        "losses/actor_loss": actor_loss.detach(),
-        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
-        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
-        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
-    }
-
-
-def update_actor(
-    h: torch.Tensor,
-    data: Batch,
-    mix: Batch | None,
-    nets: Nets,
-    std: float,
-    actor_optimizer: torch.optim.Optimizer,
-    args: Args,
-    passes=actor_passes,
-) -> dict[str, torch.Tensor]:
-    """One actor step, the optimizer eager after `passes` as in update_critic. h: the features of s_t from the critic
-    update, detached (DrQ-v2 trains the encoder only through the critic)."""
-    nets.critic.requires_grad_(False)  # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
-    actor_loss, metrics = passes(h, data, mix, nets, std, args)
-    nets.critic.requires_grad_(True)
-    actor_optimizer.zero_grad(set_to_none=True)
-    actor_loss.backward()
-    actor_optimizer.step()
-    return metrics
-
-
-def update(
-    data: Batch,
-    mix: Batch | None,
-    nets: Nets,
-    std: float,
-    optimizers: dict[str, torch.optim.Optimizer],
-    args: Args,
-    passes: tuple = (encode, critic_passes, actor_passes),
-) -> dict[str, torch.Tensor]:
-    """One DrQ-v2 update: encode, critic update, actor update, target update. `passes`: the encoder's pass and the two
-    steps' passes, each torch.compile'd under --compile."""
-    h, next_h = passes[0](nets.encoder, data)
-    metrics = update_critic(h, next_h, data, nets, std, optimizers["critic"], optimizers["encoder"], args, passes[1])
-    metrics |= update_actor(h.detach(), data, mix, nets, std, optimizers["actor"], args, passes[2])
-    update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
-    return metrics
-
-
-def obs_tensor(obs: np.ndarray, device: torch.device) -> torch.Tensor:
-    return torch.from_numpy(obs).to(device)[None]
-
-
-@torch.no_grad()
-def evaluate(
-    nets: Nets, env: PixelEnv, args: Args, device: torch.device, stop: StopSignals | None = None, video_path: str | None = None
-) -> dict[str, float]:
-    """Deterministic episodes (the mean action), every network in E mode; then the normalized Q bias over every
-    state of the episodes, with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end.
-
-    The critic sees each s_t randomly shifted, as the authors' cal_est_bias feeds it (self.aug before the encoder):
-    it is trained only on shifted frames, so Q(shifted s_t, a_t) is the Q it learned; the action is the one taken
-    on the unshifted s_t. The encoder runs in E (no statistic moves) where the authors leave it in train mode."""
-    set_mode(nets.encoder, "E")
-    set_mode(nets.actor, "E")
-    episode_returns, head_inputs, all_g, video = [], [], [], []
-    for episode in range(args.eval_episodes):
-        obs = env.reset()
-        observations, actions, rewards, done = [], [], [], False
-        while not done:
-            if video_path and episode == 0:
-                video.append(env.frame.transpose(1, 2, 0))
-            observations.append(obs_tensor(obs, device))
-            actions.append(nets.actor(nets.encoder(observations[-1])))
-            obs, reward, _, done = env.step(actions[-1][0].cpu().numpy())
-            rewards.append(reward)
-        episode_returns.append(sum(rewards))
-        all_g.append(discounted_returns(rewards, args.gamma))
-        for o, a in zip(torch.cat(observations).split(256), torch.cat(actions).split(256), strict=True):
-            head_inputs.append(nets.critic.head_input(nets.encoder(random_shift(o)), a))
-        if stop is not None and stop.received:
-            break
-    if video:
-        imageio.mimsave(video_path, video, fps=30, macro_block_size=1)
-    metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
-    if args.critic_modes[0] == "E" or nets.critic.critic_i_batch is not None:  # in T, Critic-I must have run once
-        q = nets.critic.critic_i_q(torch.cat(head_inputs), args.critic_modes[0])
-        metrics |= q_bias(q.cpu().numpy(), np.concatenate(all_g))
-    return metrics
-
-
-def compile_passes(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with BatchRenorm's
-    host-side count of training forwards read as an integer input rather than a constant to recompile on. (The tests
-    compile with backend="aot_eager": dynamo's guards and graph breaks do not depend on the backend.)"""
-    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
-    options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
-    return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)(compiled)
-
-
-def norm_config(args: Args, kind: NormKind) -> NormConfig:
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
-
-
-def make_nets(obs_shape: tuple[int, int, int], act_dim: int, args: Args, device: torch.device) -> Nets:
-    encoder = Encoder(obs_shape, args.encoder_norm).to(device)
-    actor = Actor(encoder.repr_dim, act_dim, args.feature_dim, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
-    critic = Critic(encoder.repr_dim, act_dim, args.feature_dim, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    critic_target = copy.deepcopy(critic)
-    critic_target.requires_grad_(False)
-    return Nets(encoder, actor, critic, critic_target)
-
-
-def package_versions() -> dict[str, str]:
-    return {name: version(name) for name in ("torch", "dm_control", "mujoco", "numpy", "tyro", "tensorboard")}
-
-
-def describe_memory(rb: FrameReplayBuffer) -> str:
-    frame_bytes = rb.frames[0].nbytes
-    per_slot = rb.nbytes / rb.capacity
-    on_host = rb.frames.device.type == "cpu"
-    where = "in host memory, committed as the buffer fills" if on_host else f"on {rb.frames.device}, allocated at once"
-    return (
-        f"replay buffer: {rb.capacity} frames x {per_slot:.0f} B = {rb.nbytes / 2**30:.2f} GiB at capacity "
-        f"({per_slot / frame_bytes:.3f}x one {'x'.join(map(str, rb.frames.shape[1:]))} uint8 frame per slot; "
-        f"frames {where})"
-    )
-
-
-def env_generators(env: PixelEnv, eval_env: PixelEnv, rb: FrameReplayBuffer) -> dict:
-    """The RNGs a checkpoint saves besides the global ones: the dm_control tasks' and the buffer's."""
-    return {"env": env.random, "eval_env": eval_env.random, "buffer": rb.rng}
-
-
-def main(args: Args) -> dict:
-    """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    show_warnings_once()
-    args, ckpt = resume_args(args)
-    check_args(args)
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
-        print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
-            file=sys.stderr,
-        )
-    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
-    run_name = os.path.basename(run_dir)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
-    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
-    if not ckpt:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
-
-    env = PixelEnv(args.env_id, args.seed, args.frame_stack, args.action_repeat)
-    # the evaluation env is seeded seed + 10_000, apart from training's, where DrQ-v2's train.py and the authors' seed
-    # it with cfg.seed, as the training env. Kept: another seed would change every archived evaluation
-    eval_env = PixelEnv(args.env_id, args.seed + 10_000, args.frame_stack, args.action_repeat)
-    video_dir = os.path.join(run_dir, "videos")
-    if args.capture_video:
-        os.makedirs(video_dir, exist_ok=True)
-
-    nets = make_nets(env.obs_shape, env.act_dim, args, device)
-    optimizers = {
-        "encoder": make_optimizer(nets.encoder.parameters(), args, args.q_lr),
-        "actor": make_optimizer(nets.actor.parameters(), args, args.policy_lr),
-        "critic": make_optimizer(nets.critic.parameters(), args, args.q_lr),
-    }
-    frame_shape = (3, *env.obs_shape[1:])
-    storage = buffer_device(args.buffer_size * math.prod(frame_shape), device)  # frames on the GPU when they fit there
-    rb = FrameReplayBuffer(args.buffer_size, frame_shape, env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed, storage)
-    # the update's passes: eager, or under --compile the encoder's pass and each step's passes and loss as a graph
-    update_passes = (encode, critic_passes, actor_passes)
-    if args.compile:
-        update_passes = tuple(compile_passes(passes) for passes in update_passes)
-
-    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-    start_time, update_start, eval_time = time.time(), None, 0.0
-    metrics: dict[str, torch.Tensor] = {}
-    agent_steps = args.total_timesteps // args.action_repeat
-    seed_steps = args.learning_starts // args.action_repeat
-    next_log, next_eval = 0, args.eval_freq
-    objects = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers.items()}
-    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
-    start_step, eval_due = 0, False
-    if ckpt:
-        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env, rb))
-        summary, metrics, next_log, next_eval = loop["summary"], loop["metrics"], loop["next_log"], loop["next_eval"]
-        start_step = summary["steps"] // args.action_repeat
-        start_time, update_start, eval_time = restore_clock(loop["clock"])
-        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
-    progress = Progress(args.total_timesteps, summary["steps"], unit="frame")
-    begun = f"resumed {ckpt['path']} at frame {summary['steps']}" if ckpt else f"run {run_dir}"
-    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
-    progress.write(describe_memory(rb))
-    obs = env.reset()  # on resume, the env's RNG goes on as saved; its episode does not
-    rb.add_first(env.frame)
-    episode_return, episode_frames = 0.0, 0
-
-    def checkpoint() -> str:
-        clock = clock_state(start_time, update_start, eval_time)
-        loop = {"summary": summary, "metrics": metrics, "next_log": next_log, "next_eval": next_eval, "clock": clock, "eval_due": eval_due}
-        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env, rb), loop)
-
-    def evaluation() -> bool:
-        """Evaluate at the current frame and log it; False when a stop signal cut it short (then nothing is logged
-        and the resumed run evaluates again)."""
-        nonlocal eval_time
-        t = time.time()
-        video_path = os.path.join(video_dir, f"eval_{summary['steps']}.mp4") if args.capture_video else None
-        result = evaluate(nets, eval_env, args, device, stop, video_path)
-        eval_time += (time.time() - t) if update_start else 0.0
-        if stop.received:
-            return False
-        for k, v in result.items():
-            writer.add_scalar(k, v, summary["steps"] - args.action_repeat)
-        ret = result["eval/episodic_return"]
-        summary["final_eval_return"] = ret
-        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
-        progress.write(
-            f"frame {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
-        )
-        return True
-
-    stop = StopSignals()
-    try:
-        if eval_due:
-            eval_due = not evaluation()
-        for step in range(start_step, agent_steps):
-            frames = step * args.action_repeat
-            std = schedule(args.stddev_schedule, step)  # DrQ-v2 reads its schedules in agent steps, not frames
-            # ALGO LOGIC: put action logic here (acting never updates running statistics)
-            if step < seed_steps:
-                action = np.random.uniform(-1.0, 1.0, env.act_dim).astype(np.float32)
-            else:
-                set_mode(nets.encoder, "E")
-                set_mode(nets.actor, "E")
-                with torch.no_grad():
-                    action = noisy_action(nets.actor(nets.encoder(obs_tensor(obs, device))), std, None)[0].cpu().numpy()
-
-            obs, reward, discount, last = env.step(action)
-            rb.add(env.frame, action, reward, discount, last)
-            episode_return += reward
-            episode_frames += args.action_repeat
-            if last:
-                writer.add_scalar("charts/episodic_return", episode_return, frames)
-                writer.add_scalar("charts/episodic_length", episode_frames, frames)
-                progress.last_return = episode_return
-                obs = env.reset()
-                rb.add_first(env.frame)
-                episode_return, episode_frames = 0.0, 0
-
-            # ALGO LOGIC: training
-            if step >= seed_steps and step % args.update_every_steps == 0:
-                if update_start is None:
-                    update_start = time.time()
-                data = rb.sample(args.batch_size, device)
-                mix = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
-                metrics |= update(data, mix, nets, std, optimizers, args, update_passes)
-                summary["updates"] += 1
-
-                if frames >= next_log or step + args.update_every_steps >= agent_steps:
-                    next_log = frames + args.log_freq
-                    values = {k: v.item() for k, v in metrics.items()}
-                    for k, v in values.items():
-                        writer.add_scalar(k, v, frames)
-                    writer.add_scalar("charts/stddev", std, frames)
-                    writer.add_scalar("charts/SPS", int((frames + args.action_repeat) / (time.time() - start_time)), frames)
-                    if not all(math.isfinite(v) for v in values.values()):
-                        summary["steps"] = frames + args.action_repeat
-                        summary["status"] = "diverged"
-                        print(f"diverged at step {frames + args.action_repeat}: a loss or Q value is not finite", file=sys.stderr)
-                        break
-
-            summary["steps"] = frames + args.action_repeat
-            progress.step(summary["steps"])
-            if summary["steps"] >= next_eval or step == agent_steps - 1:
-                next_eval = summary["steps"] + args.eval_freq
-                eval_due = not evaluation()
-            # this step's frames passed a multiple of --checkpoint-freq
-            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq < args.action_repeat and step < agent_steps - 1
-            stopping = stop.received  # read once: a signal arriving now is handled after the next step
-            if stopping or due:
-                path = checkpoint()
-            if stopping:
-                summary["status"] = "interrupted"
-                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
-                break
-        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
-            if args.checkpoint_freq or eval_due:
-                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
-            if summary["status"] == "running":
-                summary["status"] = "interrupted" if eval_due else "completed"
-    except KeyboardInterrupt:
-        summary["status"] = "interrupted"
-    finally:
-        stop.restore()
-        now = time.time()
-        summary["wall_time_s"] = now - start_time
-        update_time = now - update_start - eval_time if update_start else 0.0
-        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        if args.save_model:
-            torch.save({name: net.state_dict() for name, net in nets._asdict().items()}, os.path.join(run_dir, "model.pt"))
-        env.close()
-        eval_env.close()
-        writer.close()
-    summary["run_dir"] = run_dir
-    return summary
 
 
 if __name__ == "__main__":
