@@ -594,47 +594,15 @@ def evaluate(
 
 def main(args: Args) -> dict:
     """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    show_warnings_once()
-    args, ckpt = resume_args(args)
-    check_args(args)
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
-        print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
-            file=sys.stderr,
-        )
-    run_name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = checkpoint_run_dir(ckpt) if ckpt else os.path.join("runs", run_name)
-    run_name = os.path.basename(run_dir)
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_name,
-            save_code=True,
-        )
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
-    # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=ckpt["step"] if ckpt else None)
-    if not ckpt:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-
-    device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+    run = Run(args)  # --resume, check_args, the run directory and TensorBoard, seeding (the pasted run block, below)
+    args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = PixelEnv(args.env_id, args.seed, args.frame_stack, args.action_repeat)
     # the evaluation env is seeded seed + 10_000, apart from training's, where DrQ-v2's train.py and the authors' seed
     # it with cfg.seed, as the training env. Kept: another seed would change every archived evaluation
     eval_env = PixelEnv(args.env_id, args.seed + 10_000, args.frame_stack, args.action_repeat)
-    video_dir = os.path.join(run_dir, "videos")
-    if args.capture_video:
-        os.makedirs(video_dir, exist_ok=True)
+    if run.video_dir:
+        os.makedirs(run.video_dir, exist_ok=True)
 
     nets = make_nets(env.obs_shape, env.act_dim, args, device)
     optimizers = {
@@ -650,62 +618,29 @@ def main(args: Args) -> dict:
     if args.compile:
         update_passes = tuple(compile_passes(passes) for passes in update_passes)
 
-    summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-    start_time, update_start, eval_time = time.time(), None, 0.0
-    metrics: dict[str, torch.Tensor] = {}
-    agent_steps = args.total_timesteps // args.action_repeat
-    seed_steps = args.learning_starts // args.action_repeat
-    next_log, next_eval = 0, args.eval_freq
-    objects = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers.items()}
-    objects |= {"buffer": rb} if args.checkpoint_buffer else {}
-    start_step, eval_due = 0, False
-    if ckpt:
-        loop = restore_checkpoint(ckpt, objects | {"buffer": rb}, env_generators(env, eval_env, rb))
-        summary, metrics, next_log, next_eval = loop["summary"], loop["metrics"], loop["next_log"], loop["next_eval"]
-        start_step = summary["steps"] // args.action_repeat
-        start_time, update_start, eval_time = restore_clock(loop["clock"])
-        eval_due = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
-    progress = Progress(args.total_timesteps, summary["steps"], unit="frame")
-    begun = f"resumed {ckpt['path']} at frame {summary['steps']}" if ckpt else f"run {run_dir}"
-    progress.write(f"{begun} on {device}; follow it with: tensorboard --logdir {os.path.dirname(run_dir)}")
-    progress.write(describe_memory(rb))
-    obs = env.reset()  # on resume, the env's RNG goes on as saved; its episode does not
+    saved = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers.items()}  # what a checkpoint holds
+    saved |= {"buffer": rb}
+    run.counters["next_log"] = 0  # the first frame whose update logs its losses (a resumed run reads the saved one)
+    run.resume(saved, env_generators(env, eval_env, rb))  # under --resume: all of it as the checkpoint saved it
+    obs = env.reset()  # a resumed env's RNG goes on as saved; its episode restarts
     rb.add_first(env.frame)
+    metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
     episode_return, episode_frames = 0.0, 0
+    agent_steps, seed_steps = args.total_timesteps // args.action_repeat, args.learning_starts // args.action_repeat
 
-    def checkpoint() -> str:
-        clock = clock_state(start_time, update_start, eval_time)
-        loop = {"summary": summary, "metrics": metrics, "next_log": next_log, "next_eval": next_eval, "clock": clock, "eval_due": eval_due}
-        return save_checkpoint(run_dir, summary["steps"], args, objects, env_generators(env, eval_env, rb), loop)
+    def evaluation() -> dict[str, float]:
+        video_path = os.path.join(run.video_dir, f"eval_{run.summary['steps']}.mp4") if run.video_dir else None
+        return evaluate(nets, eval_env, args, device, run.stop, video_path)
 
-    def evaluation() -> bool:
-        """Evaluate at the current frame and log it; False when a stop signal cut it short (then nothing is logged
-        and the resumed run evaluates again)."""
-        nonlocal eval_time
-        t = time.time()
-        video_path = os.path.join(video_dir, f"eval_{summary['steps']}.mp4") if args.capture_video else None
-        result = evaluate(nets, eval_env, args, device, stop, video_path)
-        eval_time += (time.time() - t) if update_start else 0.0
-        if stop.received:
-            return False
-        for k, v in result.items():
-            writer.add_scalar(k, v, summary["steps"] - args.action_repeat)
-        ret = result["eval/episodic_return"]
-        summary["final_eval_return"] = ret
-        summary["best_eval_return"] = max(ret, summary["best_eval_return"] or -math.inf)
-        progress.write(
-            f"frame {summary['steps']}/{args.total_timesteps}  eval return {ret:.1f}  SPS {int(summary['steps'] / (time.time() - start_time))}"
-        )
-        return True
-
-    stop = StopSignals()
-    try:
-        if eval_due:
-            eval_due = not evaluation()
-        for step in range(start_step, agent_steps):
+    # a loop step is one agent step, --action-repeat frames; the run counts frames, as DrQ-v2 does
+    with run.start(saved, env_generators(env, eval_env, rb), unit="frame", every=args.action_repeat):
+        run.progress.write(describe_memory(rb))
+        if run.evaluation_due():  # a resumed run first repeats an evaluation that a stop signal cut short
+            run.log_evaluation(evaluation())
+        for step in run.steps():
             frames = step * args.action_repeat
             std = schedule(args.stddev_schedule, step)  # DrQ-v2 reads its schedules in agent steps, not frames
-            # ALGO LOGIC: put action logic here (acting never updates running statistics)
+            # acting (acting never updates running statistics)
             if step < seed_steps:
                 action = np.random.uniform(-1.0, 1.0, env.act_dim).astype(np.float32)
             else:
@@ -719,71 +654,29 @@ def main(args: Args) -> dict:
             episode_return += reward
             episode_frames += args.action_repeat
             if last:
-                writer.add_scalar("charts/episodic_return", episode_return, frames)
-                writer.add_scalar("charts/episodic_length", episode_frames, frames)
-                progress.last_return = episode_return
+                run.log_episode(frames, episode_return, episode_frames)
                 obs = env.reset()
                 rb.add_first(env.frame)
                 episode_return, episode_frames = 0.0, 0
 
-            # ALGO LOGIC: training
+            # training: every --update-every-steps agent steps once the seed frames are collected
             if step >= seed_steps and step % args.update_every_steps == 0:
-                if update_start is None:
-                    update_start = time.time()
                 data = rb.sample(args.batch_size, device)
-                mix = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
-                metrics |= update(data, mix, nets, std, optimizers, args, update_passes)
-                summary["updates"] += 1
+                buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
+                metrics |= update(data, buffer_x, nets, std, optimizers, args, update_passes)
+                run.summary["updates"] += 1
+                if frames >= run.counters["next_log"] or step + args.update_every_steps >= agent_steps:
+                    run.counters["next_log"] = frames + args.log_freq
+                    run.log_metrics(frames, metrics | {"charts/stddev": std})
 
-                if frames >= next_log or step + args.update_every_steps >= agent_steps:
-                    next_log = frames + args.log_freq
-                    values = {k: v.item() for k, v in metrics.items()}
-                    for k, v in values.items():
-                        writer.add_scalar(k, v, frames)
-                    writer.add_scalar("charts/stddev", std, frames)
-                    writer.add_scalar("charts/SPS", int((frames + args.action_repeat) / (time.time() - start_time)), frames)
-                    if not all(math.isfinite(v) for v in values.values()):
-                        summary["steps"] = frames + args.action_repeat
-                        summary["status"] = "diverged"
-                        print(f"diverged at step {frames + args.action_repeat}: a loss or Q value is not finite", file=sys.stderr)
-                        break
+            if run.evaluation_due():  # every --eval-freq frames, and after the last
+                run.log_evaluation(evaluation())
 
-            summary["steps"] = frames + args.action_repeat
-            progress.step(summary["steps"])
-            if summary["steps"] >= next_eval or step == agent_steps - 1:
-                next_eval = summary["steps"] + args.eval_freq
-                eval_due = not evaluation()
-            # this step's frames passed a multiple of --checkpoint-freq
-            due = args.checkpoint_freq and summary["steps"] % args.checkpoint_freq < args.action_repeat and step < agent_steps - 1
-            stopping = stop.received  # read once: a signal arriving now is handled after the next step
-            if stopping or due:
-                path = checkpoint()
-            if stopping:
-                summary["status"] = "interrupted"
-                print(f"{stopping}: wrote {path}; continue with --resume {run_dir}", file=sys.stderr, flush=True)
-                break
-        else:  # the last step, or no step at all when a stop signal cut the resumed run's repeated evaluation short
-            if args.checkpoint_freq or eval_due:
-                checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
-            if summary["status"] == "running":
-                summary["status"] = "interrupted" if eval_due else "completed"
-    except KeyboardInterrupt:
-        summary["status"] = "interrupted"
-    finally:
-        stop.restore()
-        now = time.time()
-        summary["wall_time_s"] = now - start_time
-        update_time = now - update_start - eval_time if update_start else 0.0
-        summary["update_sps"] = summary["updates"] / update_time if update_time > 0 else None
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        if args.save_model:
-            torch.save({name: net.state_dict() for name, net in nets._asdict().items()}, os.path.join(run_dir, "model.pt"))
-        env.close()
-        eval_env.close()
-        writer.close()
-    summary["run_dir"] = run_dir
-    return summary
+    if args.save_model:
+        torch.save({name: net.state_dict() for name, net in nets._asdict().items()}, os.path.join(run.dir, "model.pt"))
+    env.close()
+    eval_env.close()
+    return run.summary
 
 
 GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
@@ -1064,6 +957,11 @@ def check_args(args: Args) -> None:
     if args.env_id not in tasks:
         raise ConfigError(f"unknown --env-id {args.env_id!r}; valid ids are {', '.join(sorted(tasks))}.")
     check_rendering()
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        print(
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            file=sys.stderr,
+        )
 
 
 GL_HELP = (
@@ -1692,6 +1590,191 @@ class Progress:
 
 
 # ---- end of pasted block: run setup and console ----
+
+
+# ---- pasted block: run (identical in every script) ----
+# Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
+# built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
+# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it. It calls the script's own
+# check_args and package_versions.
+class Run:
+    """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
+    console, stop signals, divergence, and when to evaluate and to write checkpoints."""
+
+    def __init__(self, args: Args):
+        """Take a resumed run's flags (--resume), check them, then make the run directory, config.json and the
+        TensorBoard writer and seed the RNGs: all before any environment or network exists."""
+        show_warnings_once()
+        self.args, self.ckpt = resume_args(args)
+        args, self.resumed = self.args, self.ckpt is not None
+        check_args(args)
+        name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        self.dir = checkpoint_run_dir(self.ckpt) if self.ckpt else os.path.join("runs", name)
+        if args.track:
+            try:
+                import wandb
+            except ImportError:
+                raise ConfigError("--track needs Weights and Biases: pip install wandb.") from None
+            name = os.path.basename(self.dir)
+            wandb.init(
+                project=args.wandb_project_name,
+                entity=args.wandb_entity,
+                sync_tensorboard=True,
+                config=vars(args),
+                name=name,
+                save_code=True,
+            )
+        os.makedirs(self.dir, exist_ok=True)
+        with open(os.path.join(self.dir, "config.json"), "w") as f:
+            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+        # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
+        self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
+        if not self.ckpt:
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
+        self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
+        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+        self.metrics: dict = {}  # the latest value of each logged loss, which checkpoints save
+        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
+
+    def resume(self, saved: dict, generators: dict) -> None:
+        """Under --resume, load the checkpoint into `saved` (name -> network, optimizer, buffer or tensor) and
+        `generators` (numpy RNGs besides the global ones), and go on with its counters, clocks and last losses."""
+        if not self.ckpt:
+            return
+        loop = restore_checkpoint(self.ckpt, saved, generators)
+        self.summary, self.metrics = loop["summary"], loop["metrics"]
+        self.counters = {k: v for k, v in loop.items() if k not in ("summary", "metrics", "clock", "eval_due")}
+        self.start_time, self.update_start, self.eval_time = restore_clock(loop["clock"])
+        self.eval_pending = loop.get("eval_due", False)  # an evaluation that a stop signal cut short
+
+    def start(self, saved: dict, generators: dict, unit: str = "step", every: int = 1) -> "Run":
+        """Start the clocks, the console and the stop signals; `saved` and `generators` are what each checkpoint saves
+        (the replay buffer, named "buffer", unless --no-checkpoint-buffer). A loop step is `every` steps of the run's
+        unit (DrQ-v2: a step of the agent is --action-repeat frames). Leaving the `with` block ends the run."""
+        self.saved, self.generators, self.unit, self.every = saved, generators, unit, every
+        if not self.resumed:
+            self.start_time = time.time()
+        self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
+        self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
+        begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
+        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}")
+        self.stop = StopSignals()
+        return self
+
+    def __enter__(self) -> "Run":
+        return self
+
+    def steps(self):
+        """The loop's steps, from the first one not done (0, or a resumed run's next) to the last of --total-timesteps.
+        Between two steps: progress on the console, a checkpoint every --checkpoint-freq, and the end of the loop on a
+        divergence or a stop signal (after a checkpoint). After the last: a final checkpoint, status completed.
+        During a step, summary["steps"] counts it as done (what its logs and evaluation are written at)."""
+        args, every, last = self.args, self.every, self.args.total_timesteps // self.every
+        if self.summary["status"] != "running":  # the repeated evaluation of a resumed run diverged
+            return
+        for step in range(self.summary["steps"] // every, last):
+            if self.update_start is None and step * every >= args.learning_starts:
+                self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
+                self.progress.restart(step * every)
+                self.progress.warmup_until = None
+                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+            self.summary["steps"], self.in_step = (step + 1) * every, True
+            yield step
+            self.in_step = False
+            if self.summary["status"] != "running":  # diverged
+                return
+            steps = self.summary["steps"]
+            self.progress.step(steps)
+            stopping = self.stop.received  # read once: a signal arriving now is handled after the next step
+            if stopping or (args.checkpoint_freq and steps % args.checkpoint_freq < every and step < last - 1):
+                path = self.checkpoint()
+            if stopping:
+                self.summary["status"] = "interrupted"
+                print(f"{stopping}: wrote {path}; continue with --resume {self.dir}", file=sys.stderr, flush=True)
+                return
+        if args.checkpoint_freq or self.eval_pending:
+            self.checkpoint()  # so that a longer --total-timesteps (or the repeated evaluation) can continue the run
+        if self.summary["status"] == "running":
+            self.summary["status"] = "interrupted" if self.eval_pending else "completed"
+
+    def log_episode(self, step: int, episodic_return: float, length: int) -> None:
+        self.writer.add_scalar("charts/episodic_return", episodic_return, step)
+        self.writer.add_scalar("charts/episodic_length", length, step)
+        self.progress.last_return = float(episodic_return)
+
+    def log_metrics(self, step: int, metrics: dict) -> None:
+        """Write the losses and diagnostics (device tensors: this is the loop's only host sync) and charts/SPS at
+        `step`. A value that is not finite ends the run as diverged after this step."""
+        values = {k: float(v) for k, v in metrics.items()}
+        for k, v in values.items():
+            self.writer.add_scalar(k, v, step)
+        self.writer.add_scalar("charts/SPS", int(self.summary["steps"] / (time.time() - self.start_time)), step)
+        if not all(math.isfinite(v) for v in values.values()):
+            self.diverged(self.summary["steps"], "a loss or Q value")
+
+    def evaluation_due(self) -> bool:
+        """In the loop: whether this step ends an --eval-freq interval or the run. Before it: whether a resumed run
+        repeats an evaluation that a stop signal cut short. When it is due, the evaluation's clock starts."""
+        steps, last = self.summary["steps"], self.args.total_timesteps // self.every * self.every
+        if self.in_step:
+            due = steps % self.args.eval_freq < self.every or steps == last
+        else:
+            due = self.eval_pending
+        due = due and self.summary["status"] == "running"
+        if due:
+            self.eval_start = time.time()
+        return due
+
+    def log_evaluation(self, result: dict[str, float]) -> None:
+        """Log an evaluation at the step just done, unless a stop signal cut it short: then nothing is logged and a
+        resumed run repeats it. A return that is not finite ends the run as diverged."""
+        self.eval_time += (time.time() - self.eval_start) if self.update_start else 0.0
+        self.eval_pending = bool(self.stop.received)
+        if self.eval_pending:
+            return
+        steps = self.summary["steps"]
+        for k, v in result.items():
+            self.writer.add_scalar(k, v, steps - self.every)
+        ret = result["eval/episodic_return"]
+        if not math.isfinite(ret):
+            self.diverged(steps, "the evaluation return")
+            return
+        self.summary["final_eval_return"] = ret
+        self.summary["best_eval_return"] = max(ret, self.summary["best_eval_return"] or -math.inf)
+        sps = int(steps / (time.time() - self.start_time))
+        self.progress.write(f"{self.unit} {steps}/{self.args.total_timesteps}  eval return {ret:.1f}  SPS {sps}")
+
+    def diverged(self, steps: int, what: str) -> None:
+        self.summary["steps"], self.summary["status"] = steps, "diverged"
+        print(f"diverged at step {steps}: {what} is not finite", file=sys.stderr)
+
+    def checkpoint(self) -> str:
+        saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
+        clock = clock_state(self.start_time, self.update_start, self.eval_time)
+        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
+
+    def __exit__(self, kind, error, traceback) -> bool:
+        """Write summary.json and close TensorBoard however the loop ended. A second Ctrl-C (KeyboardInterrupt) ends
+        the run here, as interrupted."""
+        self.stop.restore()
+        if kind is KeyboardInterrupt:
+            self.summary["status"] = "interrupted"
+            self.summary["steps"] -= self.every if self.in_step else 0  # the step under way is not done
+        now = time.time()
+        self.summary["wall_time_s"] = now - self.start_time
+        update_time = now - self.update_start - self.eval_time if self.update_start else 0.0
+        self.summary["update_sps"] = self.summary["updates"] / update_time if update_time > 0 else None
+        with open(os.path.join(self.dir, "summary.json"), "w") as f:
+            json.dump(self.summary, f, indent=2)
+        self.writer.close()
+        self.summary["run_dir"] = self.dir
+        return kind is KeyboardInterrupt
+
+
+# ---- end of pasted block: run ----
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ BLOCKS = {
     "run": (r"^# ---- pasted block: run \(.*?^# ---- end of pasted block: run ----$", "class Run", "def steps"),
 }
 # the scripts that carry each block where not all five do yet (issue 19: the run block is ported script by script)
-CARRIERS = {"run": ["sac_mabn.py"]}
+CARRIERS = {"run": ["sac_mabn.py", "drqv2_mabn.py"]}
 
 
 @pytest.mark.parametrize("name", BLOCKS)
