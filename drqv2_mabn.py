@@ -420,6 +420,12 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
     return torch.optim.Adam(params, lr=lr)
 
 
+class Optimizers(NamedTuple):
+    encoder: torch.optim.Optimizer  # stepped with the critic: the critic loss trains the encoder
+    actor: torch.optim.Optimizer
+    critic: torch.optim.Optimizer
+
+
 def encode(encoder: Encoder, data: Batch) -> tuple[torch.Tensor, torch.Tensor]:
     """Random shifts, then the encoder in T mode (as DrQ-v2 trains it): s_t with gradient (the critic
     loss trains the encoder), s_{t+1} without."""
@@ -430,10 +436,10 @@ def encode(encoder: Encoder, data: Batch) -> tuple[torch.Tensor, torch.Tensor]:
     return h, next_h
 
 
-def critic_passes(
+def critic_loss(
     h: torch.Tensor, next_h: torch.Tensor, data: Batch, nets: Nets, std: float, args: Args
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The critic update's passes and its loss: under --compile, one graph (see update_critic)."""
+    """The critic update's passes (Actor-II, Critic-III, Critic-II) on the encoder's features, and its loss."""
     with torch.no_grad():
         # Actor-II: target-policy smoothing, a_{t+1} = mu(s_{t+1}) + clipped noise
         set_mode(nets.actor, args.actor_modes[1])
@@ -445,37 +451,14 @@ def critic_passes(
     # Critic-II: both critics regress on the buffer's (s_t, a_t); the encoder learns from this loss
     set_mode(nets.critic, args.critic_modes[1])
     q = nets.critic(h, data.actions)
-    qf_loss = (q - target).square().mean(1).sum()
-    return qf_loss, {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
+    loss = (q - target).square().mean(1).sum()
+    return loss, {"losses/qf_loss": loss.detach(), "losses/qf_values": q.detach().mean()}
 
 
-def update_critic(
-    h: torch.Tensor,
-    next_h: torch.Tensor,
-    data: Batch,
-    nets: Nets,
-    std: float,
-    critic_optimizer: torch.optim.Optimizer,
-    encoder_optimizer: torch.optim.Optimizer,
-    args: Args,
-    passes=critic_passes,
-) -> dict[str, torch.Tensor]:
-    """One critic step. `passes` is critic_passes, or under --compile its torch.compile'd self. The loss reaches the
-    encoder through h, which the encoder's pass outside the graph made, so the backward (through the compiled graph
-    and the encoder) and the optimizer steps run eagerly."""
-    qf_loss, metrics = passes(h, next_h, data, nets, std, args)
-    critic_optimizer.zero_grad(set_to_none=True)
-    encoder_optimizer.zero_grad(set_to_none=True)
-    qf_loss.backward()
-    critic_optimizer.step()
-    encoder_optimizer.step()
-    return metrics
-
-
-def actor_passes(
-    h: torch.Tensor, data: Batch, mix: Batch | None, nets: Nets, std: float, args: Args
+def actor_loss(
+    h: torch.Tensor, data: Batch, buffer_x: Batch | None, nets: Nets, std: float, args: Args
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The actor update's passes and its loss: under --compile, one graph (see update_critic)."""
+    """The actor update's passes (Actor-I, Critic-I) on s_t's features (detached), and its loss."""
     # Actor-I: a'_t = mu(s_t) + clipped noise
     set_mode(nets.actor, args.actor_modes[0])
     pi = noisy_action(nets.actor(h), std, args.stddev_clip)
@@ -483,67 +466,60 @@ def actor_passes(
     # batch statistics, their features taken with the encoder in E so that no encoder statistic moves.
     # Critic parameters get no gradient from the actor's loss (update_actor turns their requires_grad off).
     obs, actions = h, pi
-    if mix is not None:
+    if buffer_x is not None:
         set_mode(nets.encoder, "E")
         with torch.no_grad():
-            mix_h = nets.encoder(random_shift(mix.obs))
-        obs, actions = torch.cat([h, mix_h]), torch.cat([pi, mix.actions])
+            buffer_x_h = nets.encoder(random_shift(buffer_x.obs))
+        obs, actions = torch.cat([h, buffer_x_h]), torch.cat([pi, buffer_x.actions])
     set_mode(nets.critic, args.critic_modes[0])
     x = nets.critic.head_input(obs, actions)
     q_pi = nets.critic.heads_q(x)[:, : len(pi)].min(0).values
     nets.critic.critic_i_batch = x.detach()
-    actor_loss = -q_pi.mean()
-    return actor_loss, {
-        "losses/actor_loss": actor_loss.detach(),
+    loss = -q_pi.mean()
+    return loss, {
+        "losses/actor_loss": loss.detach(),
         # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
         "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
         "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
     }
 
 
-def update_actor(
-    h: torch.Tensor,
-    data: Batch,
-    mix: Batch | None,
-    nets: Nets,
-    std: float,
-    actor_optimizer: torch.optim.Optimizer,
-    args: Args,
-    passes=actor_passes,
-) -> dict[str, torch.Tensor]:
-    """One actor step, the optimizer eager after `passes` as in update_critic. h: the features of s_t from the critic
-    update, detached (DrQ-v2 trains the encoder only through the critic)."""
-    nets.critic.requires_grad_(False)  # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
-    actor_loss, metrics = passes(h, data, mix, nets, std, args)
-    nets.critic.requires_grad_(True)
-    actor_optimizer.zero_grad(set_to_none=True)
-    actor_loss.backward()
-    actor_optimizer.step()
-    return metrics
+def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = "inductor"):
+    """The two update steps main calls: update_critic(data, std) -> (h, metrics), which encodes the batch, and
+    update_actor(h, data, buffer_x, std) -> metrics, on the detached features h of s_t that update_critic returns
+    (DrQ-v2 trains the encoder only through the critic). The one place where --compile acts: the encoder's pass and
+    each step's passes and loss are then a torch.compile graph each. The loss reaches the encoder through h, made by
+    the encoder's graph, so the backward (through both graphs) and the optimizer steps run eagerly around them.
+    backend: torch.compile's (the tests compile with a lighter one)."""
+    encoder_pass, critic_passes, actor_passes = encode, critic_loss, actor_loss
+    if args.compile:
+        encoder_pass, critic_passes, actor_passes = (compile_graph(f, backend) for f in (encode, critic_loss, actor_loss))
+
+    def update_critic(data: Batch, std: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        h, next_h = encoder_pass(nets.encoder, data)
+        loss, metrics = critic_passes(h, next_h, data, nets, std, args)
+        optimizers.critic.zero_grad(set_to_none=True)
+        optimizers.encoder.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizers.critic.step()
+        optimizers.encoder.step()
+        return h.detach(), metrics
+
+    def update_actor(h: torch.Tensor, data: Batch, buffer_x: Batch | None, std: float) -> dict[str, torch.Tensor]:
+        nets.critic.requires_grad_(False)  # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
+        loss, metrics = actor_passes(h, data, buffer_x, nets, std, args)
+        nets.critic.requires_grad_(True)
+        optimizers.actor.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizers.actor.step()
+        return metrics
+
+    return update_critic, update_actor
 
 
-def update(
-    data: Batch,
-    mix: Batch | None,
-    nets: Nets,
-    std: float,
-    optimizers: dict[str, torch.optim.Optimizer],
-    args: Args,
-    passes: tuple = (encode, critic_passes, actor_passes),
-) -> dict[str, torch.Tensor]:
-    """One DrQ-v2 update: encode, critic update, actor update, target update. `passes`: the encoder's pass and the two
-    steps' passes, each torch.compile'd under --compile."""
-    h, next_h = passes[0](nets.encoder, data)
-    metrics = update_critic(h, next_h, data, nets, std, optimizers["critic"], optimizers["encoder"], args, passes[1])
-    metrics |= update_actor(h.detach(), data, mix, nets, std, optimizers["actor"], args, passes[2])
-    update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
-    return metrics
-
-
-def compile_passes(passes, backend: str = "inductor"):
+def compile_graph(passes, backend: str = "inductor"):
     """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with BatchRenorm's
-    host-side count of training forwards read as an integer input rather than a constant to recompile on. (The tests
-    compile with backend="aot_eager": dynamo's guards and graph breaks do not depend on the backend.)"""
+    host-side count of training forwards read as an integer input rather than a constant to recompile on."""
     # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
     options = {"fallback_random": True} if backend == "inductor" else None
     compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
@@ -605,20 +581,17 @@ def main(args: Args) -> dict:
         os.makedirs(run.video_dir, exist_ok=True)
 
     nets = make_nets(env.obs_shape, env.act_dim, args, device)
-    optimizers = {
-        "encoder": make_optimizer(nets.encoder.parameters(), args, args.q_lr),
-        "actor": make_optimizer(nets.actor.parameters(), args, args.policy_lr),
-        "critic": make_optimizer(nets.critic.parameters(), args, args.q_lr),
-    }
+    optimizers = Optimizers(
+        encoder=make_optimizer(nets.encoder.parameters(), args, args.q_lr),
+        actor=make_optimizer(nets.actor.parameters(), args, args.policy_lr),
+        critic=make_optimizer(nets.critic.parameters(), args, args.q_lr),
+    )
     frame_shape = (3, *env.obs_shape[1:])
     storage = buffer_device(args.buffer_size * math.prod(frame_shape), device)  # frames on the GPU when they fit there
     rb = FrameReplayBuffer(args.buffer_size, frame_shape, env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed, storage)
-    # the update's passes: eager, or under --compile the encoder's pass and each step's passes and loss as a graph
-    update_passes = (encode, critic_passes, actor_passes)
-    if args.compile:
-        update_passes = tuple(compile_passes(passes) for passes in update_passes)
+    update_critic, update_actor = update_steps(nets, optimizers, args)  # eager or --compile
 
-    saved = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers.items()}  # what a checkpoint holds
+    saved = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers._asdict().items()}  # what a checkpoint holds
     saved |= {"buffer": rb}
     run.counters["next_log"] = 0  # the first frame whose update logs its losses (a resumed run reads the saved one)
     run.resume(saved, env_generators(env, eval_env, rb))  # under --resume: all of it as the checkpoint saved it
@@ -663,7 +636,9 @@ def main(args: Args) -> dict:
             if step >= seed_steps and step % args.update_every_steps == 0:
                 data = rb.sample(args.batch_size, device)
                 buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
-                metrics |= update(data, buffer_x, nets, std, optimizers, args, update_passes)
+                h, critic_metrics = update_critic(data, std)  # h: s_t's features (detached), which the actor step reuses
+                metrics |= critic_metrics | update_actor(h, data, buffer_x, std)
+                update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
                 run.summary["updates"] += 1
                 if frames >= run.counters["next_log"] or step + args.update_every_steps >= agent_steps:
                     run.counters["next_log"] = frames + args.log_freq

@@ -68,14 +68,14 @@ def drqv2_objects():
     env = m.PixelEnv(args.env_id, 1, args.frame_stack, args.action_repeat)
     eval_env = m.PixelEnv(args.env_id, 2, args.frame_stack, args.action_repeat)
     nets = m.make_nets(env.obs_shape, env.act_dim, args, torch.device("cpu"))
-    opts = {name: m.make_optimizer(getattr(nets, name).parameters(), args, 1e-4) for name in ("encoder", "actor", "critic")}
-    populate_adam(*opts.values())
+    opts = m.Optimizers(*(m.make_optimizer(getattr(nets, name).parameters(), args, 1e-4) for name in m.Optimizers._fields))
+    populate_adam(*opts)
     rb = m.FrameReplayBuffer(args.buffer_size, (3, 84, 84), env.act_dim, args.frame_stack, args.n_step, args.gamma, 1)
     rng = np.random.default_rng(0)
     rb.frames[:N] = torch.from_numpy(rng.integers(0, 256, (N, 3, 84, 84), dtype=np.uint8))
     rb.actions[:N] = rng.random((N, env.act_dim))
     rb.written = N
-    objects = nets._asdict() | {f"{k}_optimizer": o for k, o in opts.items()} | {"buffer": rb}
+    objects = nets._asdict() | {f"{k}_optimizer": o for k, o in opts._asdict().items()} | {"buffer": rb}
     return m, args, objects, m.env_generators(env, eval_env, rb), "DrQ-v2 (default networks), 3x84x84 uint8 frames"
 
 

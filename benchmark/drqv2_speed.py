@@ -55,11 +55,12 @@ def main(opt: Options) -> None:
     drq.check_args(args)
     env = drq.PixelEnv(args.env_id, args.seed, args.frame_stack, args.action_repeat)
     nets = drq.make_nets(env.obs_shape, env.act_dim, args, device)
-    optimizers = {
-        "encoder": drq.make_optimizer(nets.encoder.parameters(), args, args.q_lr),
-        "actor": drq.make_optimizer(nets.actor.parameters(), args, args.policy_lr),
-        "critic": drq.make_optimizer(nets.critic.parameters(), args, args.q_lr),
-    }
+    optimizers = drq.Optimizers(
+        encoder=drq.make_optimizer(nets.encoder.parameters(), args, args.q_lr),
+        actor=drq.make_optimizer(nets.actor.parameters(), args, args.policy_lr),
+        critic=drq.make_optimizer(nets.critic.parameters(), args, args.q_lr),
+    )
+    update_critic, update_actor = drq.update_steps(nets, optimizers, args)
     steps = opt.seed_steps + opt.updates * args.update_every_steps
     rb = drq.FrameReplayBuffer(steps + steps // 100 + 4, (3, 84, 84), env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed)
 
@@ -70,9 +71,8 @@ def main(opt: Options) -> None:
             "physics",
             "act",
             "replay sample",
-            "update: encoder forward",
-            "update: critic (+ encoder backward)",
-            "update: actor + target",
+            "update: critic step (+ encoder)",
+            "update: actor step + target",
         ],
         0.0,
     )
@@ -111,7 +111,8 @@ def main(opt: Options) -> None:
         timers[k] = 0.0
 
     # burn-in: one update outside the timing (allocations, first-call overheads)
-    drq.update(rb.sample(args.batch_size, device), None, nets, 1.0, optimizers, args)
+    data = rb.sample(args.batch_size, device)
+    update_actor(update_critic(data, 1.0)[0], data, None, 1.0)
     t_phase = time.perf_counter()
     for step in range(opt.updates * args.update_every_steps):
         t = time.perf_counter()
@@ -129,18 +130,15 @@ def main(opt: Options) -> None:
             t = time.perf_counter()
             data = rb.sample(args.batch_size, device)
             timers["replay sample"] += time.perf_counter() - t
-            # drq.update(), split into its parts; .item() waits for the device before the clock is read
+            # main's update, a timer around each step; .item() waits for the device before the clock is read
             t = time.perf_counter()
-            h, next_h = drq.encode(nets.encoder, data)
-            h.sum().item()
-            timers["update: encoder forward"] += time.perf_counter() - t
+            h, metrics = update_critic(data, 1.0)
+            metrics["losses/qf_loss"].item()
+            timers["update: critic step (+ encoder)"] += time.perf_counter() - t
             t = time.perf_counter()
-            drq.update_critic(h, next_h, data, nets, 1.0, optimizers["critic"], optimizers["encoder"], args)["losses/qf_loss"].item()
-            timers["update: critic (+ encoder backward)"] += time.perf_counter() - t
-            t = time.perf_counter()
-            drq.update_actor(h.detach(), data, None, nets, 1.0, optimizers["actor"], args)["losses/actor_loss"].item()
+            update_actor(h, data, None, 1.0)["losses/actor_loss"].item()
             drq.update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
-            timers["update: actor + target"] += time.perf_counter() - t
+            timers["update: actor step + target"] += time.perf_counter() - t
     phase = time.perf_counter() - t_phase
     frames = opt.updates * args.update_every_steps * args.action_repeat
     print(

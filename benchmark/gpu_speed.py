@@ -8,10 +8,10 @@ Each script's update steps are built as its main builds them: its networks at th
 MLP scripts at Humanoid-v4's observation and action sizes, DrQ-v2 at 84x84 frame stacks and 6 actions, SD-SAC at
 Pong's), its optimizers, its update functions, and for the variants the script's own compile_passes (--compile)
 and tensordict's CudaGraphModule around each whole update step (--cudagraphs, the MLP scripts only: DrQ-v2 and
-SD-SAC have no such flag; sac_mabn.py's update_steps makes both choices itself); CrossQ's BatchRenorm past its warm-up (--brn-warmup-steps 0), as for most of a run.
+SD-SAC have no such flag; sac_mabn.py's and drqv2_mabn.py's update_steps make these choices themselves); CrossQ's BatchRenorm past its warm-up (--brn-warmup-steps 0), as for most of a run.
 One "update" is what the training loop does for one environment step after
-learning-starts: the critic step, the actor steps that are due, the target update (DrQ-v2: one `update`; SD-SAC:
-one critic and one actor step). The batches are random tensors already on the device, so replay sampling is left
+learning-starts: the critic step, the actor steps that are due, the target update (DrQ-v2 and SD-SAC: one critic
+and one actor step). The batches are random tensors already on the device, so replay sampling is left
 out. Columns: update SPS after the warm-up; the peak GPU memory of the variant; its warm-up time (the first
 --warmup updates, which compile and record) less what as many updates take once warm.
 """
@@ -133,11 +133,12 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
     if name == "drqv2":
         obs_shape, act_dim = ((9, 16, 16) if smoke else (9, 84, 84)), 6
         nets = m.make_nets(obs_shape, act_dim, args, device)
-        optimizers = {
-            k: m.make_optimizer(getattr(nets, k).parameters(), args, args.q_lr if k != "actor" else args.policy_lr)
-            for k in ("encoder", "actor", "critic")
-        }
-        passes = tuple(wrap(p) for p in (m.encode, m.critic_passes, m.actor_passes))
+        optimizers = m.Optimizers(
+            encoder=m.make_optimizer(nets.encoder.parameters(), args, args.q_lr),
+            actor=m.make_optimizer(nets.actor.parameters(), args, args.policy_lr),
+            critic=m.make_optimizer(nets.critic.parameters(), args, args.q_lr),
+        )
+        update_critic, update_actor = m.update_steps(nets, optimizers, args, backend)  # its eager / --compile choice
 
         def batch(g):
             frames = lambda: torch.randint(0, 256, (b, *obs_shape), dtype=torch.uint8, generator=g, device=device)  # noqa: E731
@@ -145,7 +146,10 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
             return m.Batch(frames(), u(b, act_dim) * 2 - 1, u(b), torch.full((b,), 0.99**3, device=device), frames())
 
         def update(step, data):
-            return m.update(data, None, nets, 0.5, optimizers, args, passes)
+            h, metrics = update_critic(data, 0.5)
+            metrics |= update_actor(h, data, None, 0.5)
+            m.update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
+            return metrics
 
         return update, batch
     obs_shape, n_actions = ((4, 36, 36) if smoke else (4, 84, 84)), 6

@@ -16,6 +16,7 @@ import gymnasium as gym
 import pytest
 import torch
 from conftest import ROOT, load_script
+from torch._dynamo.eval_frame import _debug_get_cache_entry_list
 from torch._dynamo.utils import counters
 
 SPACES = SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (3,)), action_space=gym.spaces.Box(-1, 1, (2,)))
@@ -261,7 +262,8 @@ def frames(shape: tuple[int, ...], g: torch.Generator) -> torch.Tensor:
 
 def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
     # bugs caught: DrQ-v2's exploration std (a new float every step) read as a constant (a recompile per step), the
-    # encoder's pass or a step's passes breaking the graph, compiled passes that compute something else than eager
+    # encoder's pass or a step's passes breaking the graph, compiled passes that compute something else than eager,
+    # update_steps leaving a pass eager under --compile
     m = script("drqv2")
     obs_shape, act_dim = (9, 16, 16), 2
     args = m.Args(batch_size=B, feature_dim=6, actor_hidden=(8,), critic_hidden=(8,), env_id="cartpole_swingup", critic_modes="ETT")
@@ -271,10 +273,9 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
     for kind in ("eager", "compiled"):
         torch.manual_seed(0)
         nets = m.make_nets(obs_shape, act_dim, args, torch.device("cpu"))
-        optimizers = {k: torch.optim.SGD(getattr(nets, k).parameters(), lr=1e-2) for k in ("encoder", "actor", "critic")}
-        passes = (m.encode, m.critic_passes, m.actor_passes)
-        if kind == "compiled":
-            passes = tuple(m.compile_passes(p, backend="aot_eager") for p in passes)
+        optimizers = m.Optimizers(*(torch.optim.SGD(getattr(nets, k).parameters(), lr=1e-2) for k in m.Optimizers._fields))
+        compiled = dataclasses.replace(args, compile=kind == "compiled")
+        update_critic, update_actor = m.update_steps(nets, optimizers, compiled, backend="aot_eager")
         g, out = torch.Generator().manual_seed(1), []
         torch.manual_seed(2)
         for step in range(6):
@@ -286,11 +287,16 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
                 frames(obs_shape, g),
             )
             m.set_mode(nets.actor, "E")  # acting
-            out.append(m.update(data, None, nets, 1.0 - 0.1 * step, optimizers, args, passes))
+            std = 1.0 - 0.1 * step
+            h, metrics = update_critic(data, std)
+            out.append(metrics | update_actor(h, data, None, std))
+            m.update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
             if step == 1:
                 warm.update(counters["stats"])
         runs[kind] = (out, nets)
     assert not counters["graph_break"], dict(counters["graph_break"])
+    for f in (m.encode, m.critic_loss, m.actor_loss):  # each compiled by update_steps under --compile
+        assert _debug_get_cache_entry_list(f.__code__), f"{f.__name__} ran eagerly"
     assert counters["stats"]["unique_graphs"] == warm["unique_graphs"], "a recompile after the first updates"
     assert_same_run(runs["eager"][0], runs["compiled"][0], runs["eager"][1], runs["compiled"][1])
 

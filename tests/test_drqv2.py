@@ -55,12 +55,17 @@ def tiny_batch(drq, n=8):
 def tiny_setup(drq, args):
     torch.manual_seed(0)
     nets = drq.make_nets(OBS_SHAPE, ACT_DIM, args, torch.device("cpu"))
-    optimizers = {
-        "encoder": torch.optim.Adam(nets.encoder.parameters(), lr=1e-3),
-        "actor": torch.optim.Adam(nets.actor.parameters(), lr=1e-3),
-        "critic": torch.optim.Adam(nets.critic.parameters(), lr=1e-3),
-    }
+    optimizers = drq.Optimizers(*(torch.optim.Adam(getattr(nets, name).parameters(), lr=1e-3) for name in drq.Optimizers._fields))
     return nets, optimizers
+
+
+def one_update(drq, data, buffer_x, nets, std, optimizers, args):
+    """One update as main runs it: the critic step, the actor step on the critic step's features, the target step."""
+    update_critic, update_actor = drq.update_steps(nets, optimizers, args)
+    h, metrics = update_critic(data, std)
+    metrics |= update_actor(h, data, buffer_x, std)
+    drq.update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
+    return metrics
 
 
 def norm_layers(drq, net):
@@ -90,7 +95,7 @@ def test_every_mode_combination_runs_each_step_in_its_mode(drq, norm):
         args = tiny_args(drq, actor_modes=actor_modes, critic_modes=critic_modes, actor_norm=norm, critic_norm=norm, brn_warmup_steps=0)
         nets, optimizers = tiny_setup(drq, args)
         log, handles = record_passes(drq, nets)
-        drq.update(tiny_batch(drq), None, nets, 0.5, optimizers, args)
+        one_update(drq, tiny_batch(drq), None, nets, 0.5, optimizers, args)
         for h in handles:
             h.remove()
         # the update's order: Actor-II, Critic-III, Critic-II, then Actor-I, Critic-I; two hidden norm layers per pass
@@ -112,7 +117,7 @@ def test_encoder_is_in_train_mode_during_updates_and_eval_mode_when_acting(drq):
     for m in nets.encoder.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
             m.register_forward_hook(lambda mod, i, o: flags.append(mod.training))
-    drq.update(tiny_batch(drq), None, nets, 0.5, optimizers, args)
+    one_update(drq, tiny_batch(drq), None, nets, 0.5, optimizers, args)
     assert flags and all(flags)  # both encoder passes (s_t, s_{t+1}), every BatchNorm2d in T
     stats = [b.clone() for b in drq.norm_buffers(nets.encoder)]
     flags.clear()
@@ -127,15 +132,15 @@ def test_actor_step_leaves_critic_and_encoder_untouched_and_mixed_rows_only_shap
     args = tiny_args(drq, critic_modes="TTT", critic_i_mix_ratio=2)
     nets, optimizers = tiny_setup(drq, args)
     data, mix = tiny_batch(drq), tiny_batch(drq, 4)
-    h, next_h = drq.encode(nets.encoder, data)
-    drq.update_critic(h, next_h, data, nets, 0.5, optimizers["critic"], optimizers["encoder"], args)
+    update_critic, update_actor = drq.update_steps(nets, optimizers, args)
+    h, _ = update_critic(data, 0.5)
     critic_before = copy.deepcopy(nets.critic.state_dict())
     encoder_before = copy.deepcopy(nets.encoder.state_dict())
     actor_before = copy.deepcopy(nets.actor.state_dict())
     no_mix_critic = copy.deepcopy(nets.critic)
     for p in itertools.chain(nets.critic.parameters(), nets.encoder.parameters()):
         p.grad = None  # left over from the critic update
-    metrics = drq.update_actor(h.detach(), data, mix, nets, 0.5, optimizers["actor"], args)
+    metrics = update_actor(h, data, mix, 0.5)
     assert torch.isfinite(metrics["losses/actor_loss"])
     for p in itertools.chain(nets.critic.parameters(), nets.encoder.parameters()):
         assert p.grad is None  # no gradient reaches the critic or the encoder, mixed rows included
@@ -317,7 +322,7 @@ def test_critic_i_mixed_rows_are_shifted_frames_encoded_in_e(drq):
     heads_inputs = []
     nets.critic.heads.register_forward_pre_hook(lambda mod, inp: heads_inputs.append(inp[0]))
     torch.manual_seed(12)
-    drq.update_actor(h.detach(), data, mix, nets, 2.0, optimizers["actor"], args)
+    drq.update_steps(nets, optimizers, args)[1](h.detach(), data, mix, 2.0)  # update_actor
     with torch.no_grad():
         actor.train()
         clipped_noise_action(actor(h), 2.0, 0.3, seed=12)  # Actor-I's noise: the draw before the mixed rows' crops
@@ -491,7 +496,7 @@ def test_evaluation_runs_in_eval_mode_and_moves_no_statistic(drq):
     result = drq.evaluate(nets, FakePixelEnv(), args, torch.device("cpu"))
     assert result["eval/episodic_return"] == pytest.approx(sum(0.1 * t for t in range(1, 13)) + 6)  # episodes 0 and 1: +0, +12
     assert "diagnostics/q_bias_mean" not in result
-    drq.update(tiny_batch(drq), None, nets, 0.5, optimizers, args)
+    one_update(drq, tiny_batch(drq), None, nets, 0.5, optimizers, args)
     for net in nets:
         drq.set_mode(net, "T")
     before = [b.clone() for net in nets for b in drq.norm_buffers(net)]
@@ -552,7 +557,7 @@ def test_critic_target_and_loss_against_an_independent_computation(drq, actor_mo
     std = 2.0  # most of the noise is clipped
 
     torch.manual_seed(11)
-    metrics = drq.update_critic(h, next_h, data, nets, std, optimizers["critic"], optimizers["encoder"], args)
+    _, metrics = drq.critic_loss(h, next_h, data, nets, std, args)
 
     with torch.no_grad():
         actor.train(actor_modes[1] == "T")
@@ -585,7 +590,7 @@ def test_actor_loss_and_action_diagnostics_against_an_independent_computation(dr
     nets.critic.heads.register_forward_pre_hook(lambda mod, inp: heads_inputs.append(inp[0]))
 
     torch.manual_seed(12)
-    metrics = drq.update_actor(h, data, mix, nets, 2.0, optimizers["actor"], args)
+    metrics = drq.update_steps(nets, optimizers, args)[1](h, data, mix, 2.0)  # update_actor
 
     with torch.no_grad():
         actor.train()  # Actor-I in T (--actor-modes TT)
@@ -609,18 +614,18 @@ def test_actor_loss_and_action_diagnostics_against_an_independent_computation(dr
 
 def test_update_steps_the_encoder_by_the_critic_loss_only_and_the_target_critic_by_tau(drq, monkeypatch):
     # bugs caught: the encoder not stepped, or stepped by the actor's loss as well (features not detached for the
-    # actor), the target critic (trunk included) not moved after the update, or moved by 1 - tau, or its running
-    # statistics left out under --target-norm-stats soft
+    # actor), the target critic (trunk included) moved by 1 - tau, or its running statistics left out under
+    # --target-norm-stats soft (that main moves it after every update: the loop test below)
     monkeypatch.setattr(drq, "random_shift", lambda obs: obs)
     args = tiny_args(drq, tau=0.25, target_norm_stats="soft")
     nets, _ = tiny_setup(drq, args)
     perturb(nets.critic_target)
     lr = 0.1
-    optimizers = {name: torch.optim.SGD(getattr(nets, name).parameters(), lr=lr) for name in ("encoder", "actor", "critic")}
+    optimizers = drq.Optimizers(*(torch.optim.SGD(getattr(nets, name).parameters(), lr=lr) for name in drq.Optimizers._fields))
     data = tiny_batch(drq)._replace(discounts=DISCOUNTS.clone())
     encoder, actor, critic, target = (copy.deepcopy(n) for n in nets)
 
-    drq.update(data, None, nets, 0.0, optimizers, args)  # std 0: no noise to reproduce
+    one_update(drq, data, None, nets, 0.0, optimizers, args)  # std 0: no noise to reproduce
 
     h = encoder(data.obs)  # the critic loss alone, through the encoder
     with torch.no_grad():
@@ -688,7 +693,7 @@ def test_q_bias_over_every_state_with_critic_is_statistics_and_shifted_frames(dr
     # returns not summed to the episode's end
     args = tiny_args(drq, critic_modes=critic_i + "TT", gamma=GAMMA_TEST, eval_episodes=2)
     nets, optimizers = tiny_setup(drq, args)
-    drq.update(tiny_batch(drq), None, nets, 0.5, optimizers, args)  # a Critic-I pass: its batch is kept
+    one_update(drq, tiny_batch(drq), None, nets, 0.5, optimizers, args)  # a Critic-I pass: its batch is kept
     perturb(nets.critic, 0.05)  # running statistics far from the last batch's
     shifted = []
     real_shift = drq.random_shift
@@ -774,17 +779,22 @@ def test_loop_reads_the_stddev_schedule_in_agent_steps_and_moves_the_target_afte
     # --action-repeat 2), updates on the wrong agent steps, an update without its target step, the target moved by
     # another tau
     seen, targets = [], []
-    real_update, real_target = drq.update, drq.update_target
+    real_steps, real_target = drq.update_steps, drq.update_target
 
-    def update(data, mix, nets, std, *rest):
-        seen.append((LoopEnv.made[0].steps - 1, std))  # the agent step just taken, and the std it updates with
-        return real_update(data, mix, nets, std, *rest)
+    def update_steps(*args, **kwargs):
+        update_critic, update_actor = real_steps(*args, **kwargs)
+
+        def critic_step(data, std):
+            seen.append((LoopEnv.made[0].steps - 1, std))  # the agent step just taken, and the std it updates with
+            return update_critic(data, std)
+
+        return critic_step, update_actor
 
     def update_target(online, target, tau, how):
         targets.append(tau)
         real_target(online, target, tau, how)
 
-    monkeypatch.setattr(drq, "update", update)
+    monkeypatch.setattr(drq, "update_steps", update_steps)
     monkeypatch.setattr(drq, "update_target", update_target)
     summary = drq.main(loop(stddev_schedule="linear(1.0,0.1,40)", tau=0.05))
     assert summary["status"] == "completed" and summary["updates"] == len(seen) == len(targets) == 8
@@ -890,19 +900,19 @@ def test_main_steps_encoder_and_critic_at_q_lr_and_the_actor_at_policy_lr(drq, l
     # critic's on --policy-lr or the actor's on --q-lr (equal at the defaults, so set apart here); an optimizer given
     # another network's parameters; make_optimizer's SGD ignoring its lr
     seen = {}
-    real_update = drq.update
+    real_steps = drq.update_steps
 
-    def update(data, mix, nets, std, optimizers, *rest):
+    def update_steps(nets, optimizers, *rest, **kwargs):
         seen.update(nets=nets, optimizers=optimizers)
-        return real_update(data, mix, nets, std, optimizers, *rest)
+        return real_steps(nets, optimizers, *rest, **kwargs)
 
-    monkeypatch.setattr(drq, "update", update)
+    monkeypatch.setattr(drq, "update_steps", update_steps)
     assert drq.main(loop(total_timesteps=12, policy_lr=2e-4, q_lr=5e-4))["status"] == "completed"
     nets, optimizers = seen["nets"], seen["optimizers"]
-    assert sorted(optimizers) == ["actor", "critic", "encoder"]
+    assert sorted(optimizers._fields) == ["actor", "critic", "encoder"]
     for name, lr in (("encoder", 5e-4), ("critic", 5e-4), ("actor", 2e-4)):
-        (group,) = optimizers[name].param_groups
-        assert isinstance(optimizers[name], torch.optim.Adam) and group["lr"] == lr, name
+        (group,) = getattr(optimizers, name).param_groups
+        assert isinstance(getattr(optimizers, name), torch.optim.Adam) and group["lr"] == lr, name
         assert [id(p) for p in group["params"]] == [id(p) for p in getattr(nets, name).parameters()], name
     sgd = drq.make_optimizer([torch.zeros(1, requires_grad=True)], tiny_args(drq, optimizer="sgd"), 0.05)
     assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05
