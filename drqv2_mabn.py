@@ -60,8 +60,8 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """run each update step's passes and loss as one torch.compile graph (backward and optimizer steps stay eager);
-    the first updates compile (minutes on a CPU), later ones never recompile"""
+    """compile the encoder's pass and each update step's passes and loss into a torch.compile graph each (the first
+    updates wait for it)"""
     track: bool = False
     """log to Weights and Biases as well (needs `pip install wandb`)"""
     wandb_project_name: str = "ma-bn"
@@ -148,40 +148,15 @@ class Args:
     eval_episodes: int = 10
     """episodes per evaluation"""
     log_freq: int = 1000
-    """frames between logged losses; also how often divergence is checked (the only host sync)"""
+    """frames between logged losses, which is also when divergence is checked"""
     checkpoint_freq: int = 250_000
-    """frames between checkpoints in `<run dir>/checkpoints` (the two newest are kept; also one at the end); 0 = off.
-    SIGTERM (e.g. SLURM preemption) or SIGINT (Ctrl-C) at any time finishes the current step, writes a checkpoint,
-    sets summary.json's status to interrupted and exits with status 130"""
+    """frames between checkpoints in `<run dir>/checkpoints` (the two newest are kept, and one at the end); 0 = off.
+    SIGTERM or Ctrl-C finishes the step, writes a checkpoint and exits with status 130"""
     checkpoint_buffer: bool = True
-    """save the replay buffer's filled part in checkpoints; without it they are small, but a resumed run refills the
-    buffer (--learning-starts more frames of random actions) before it updates again"""
+    """save the replay buffer's filled part in checkpoints (without it, a resumed run refills the buffer first)"""
     resume: str | None = None
-    """continue a run, in its run directory, from a checkpoint file or a run directory's newest checkpoint: networks,
-    optimizers, buffer, RNGs, counters and logs go on as saved, but the environment restarts from a reset (an env's
-    internal state cannot in general be saved). Flags left at their defaults take the run's values; changing one that
-    shapes the run (env, sizes, norms, modes, ...) is refused"""
-
-
-def import_dm_control():
-    """mujoco and dm_control load their OpenGL backend at import, so a missing one fails here; they are
-    imported here rather than at the top so that the failure gets its one sentence."""
-    try:
-        from dm_control import manipulation, suite
-    except (ImportError, OSError, RuntimeError, AttributeError) as e:
-        raise ConfigError(GL_HELP.format(error=f"{type(e).__name__}: {e}")) from e
-    return suite, manipulation
-
-
-def dmc_tasks() -> dict[str, tuple[str, str]]:
-    """--env-id -> (domain, task): every suite task as domain_task (suite.ALL_TASKS, as DrQ-v2 accepts: the
-    BENCHMARKING set plus the extra quadruped, dog, ... tasks; ball_in_cup_catch also as DrQ-v2's cup_catch),
-    and the manipulation task reach_duplo (dm_control's reach_duplo_vision)."""
-    suite, _ = import_dm_control()
-    tasks = {f"{domain}_{task}": (domain, task) for domain, task in suite.ALL_TASKS}
-    tasks["cup_catch"] = ("ball_in_cup", "catch")
-    tasks["reach_duplo"] = ("manipulation", "reach_duplo_vision")
-    return tasks
+    """continue a run in its run directory, from a checkpoint file or the directory's newest one (the environment
+    restarts from a reset); flags left out take the run's values, and a changed flag that shapes the run is refused"""
 
 
 class PixelEnv:
@@ -391,10 +366,10 @@ def norm_config(args: Args, kind: NormKind) -> "NormConfig":
 
 
 class Nets(NamedTuple):
-    encoder: Encoder
+    encoder: Encoder  # always T in updates, E when acting and evaluating
     actor: Actor
-    critic: Critic
-    critic_target: Critic
+    critic: Critic  # the twin Q heads over one trunk
+    critic_target: Critic  # Critic-III's
 
 
 def make_nets(obs_shape: tuple[int, int, int], act_dim: int, args: Args, device: torch.device) -> Nets:
@@ -407,6 +382,8 @@ def make_nets(obs_shape: tuple[int, int, int], act_dim: int, args: Args, device:
 
 
 class Batch(NamedTuple):
+    """Transitions as FrameReplayBuffer (below main) gathers them."""
+
     obs: torch.Tensor  # uint8 [B, 3 * frame_stack, H, W]
     actions: torch.Tensor
     rewards: torch.Tensor  # n-step discounted reward sum
@@ -485,12 +462,11 @@ def actor_loss(
 
 
 def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = "inductor"):
-    """The two update steps main calls: update_critic(data, std) -> (h, metrics), which encodes the batch, and
-    update_actor(h, data, buffer_x, std) -> metrics, on the detached features h of s_t that update_critic returns
-    (DrQ-v2 trains the encoder only through the critic). The one place where --compile acts: the encoder's pass and
-    each step's passes and loss are then a torch.compile graph each. The loss reaches the encoder through h, made by
-    the encoder's graph, so the backward (through both graphs) and the optimizer steps run eagerly around them.
-    backend: torch.compile's (the tests compile with a lighter one)."""
+    """The two update steps main calls: update_critic(data, std) -> (h, metrics) encodes the batch and steps critic
+    and encoder; update_actor(h, data, buffer_x, std) -> metrics steps the actor on h, s_t's features detached (DrQ-v2
+    trains the encoder through the critic only). The one place where --compile acts: the encoder's pass and each
+    step's passes and loss are then a torch.compile graph each, and the backward (which reaches the encoder through h)
+    and the optimizer steps run eagerly around them. backend: torch.compile's (the tests compile with a lighter one)."""
     encoder_pass, critic_passes, actor_passes = encode, critic_loss, actor_loss
     if args.compile:
         encoder_pass, critic_passes, actor_passes = (compile_graph(f, backend) for f in (encode, critic_loss, actor_loss))
@@ -517,12 +493,12 @@ def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = 
     return update_critic, update_actor
 
 
-def compile_graph(passes, backend: str = "inductor"):
-    """`passes` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with BatchRenorm's
+def compile_graph(fn, backend: str = "inductor"):
+    """`fn` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with BatchRenorm's
     host-side count of training forwards read as an integer input rather than a constant to recompile on."""
     # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
     options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(passes, fullgraph=True, backend=backend, options=options)
+    compiled = torch.compile(fn, fullgraph=True, backend=backend, options=options)
     return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)(compiled)
 
 
@@ -687,14 +663,11 @@ class FrameReplayBuffer:
     limit (truncation, how every DMC episode ends) bootstraps from the real last frame. Transitions of
     the episode still being collected are sampled only once their whole n-step window is written.
 
-    Three differences from DrQ-v2's replay_buffer.py. Two are where an episode ends: DrQ-v2 samples only full n-step
-    windows, so an episode's last n - 1 transitions are never trained on (here their windows are cut short and
-    bootstrap with gamma^k); and its ExtendedTimeStepWrapper stores `discount or 1.0`, which turns a termination's
-    discount 0 into 1 (here a termination stops the bootstrap). The suite tasks (but lqr) and reach_duplo never terminate,
-    so only the first of these shows there. The third: DrQ-v2 stores an episode only when it ends (ReplayBufferStorage
-    writes it as one file, which the loader's workers fetch every 1000 samples), so it never samples the episode still
-    being collected; here its transitions are sampled as soon as their n-step window is written, as a ring of frames
-    has no episode files to wait for (one episode's worth of the buffer, a large share of it only early in training).
+    Where it departs from DrQ-v2's replay_buffer.py (README.md says more): an episode's last n - 1 transitions
+    are trained on, their windows cut short (DrQ-v2 samples full windows only); a termination stops the bootstrap
+    (DrQ-v2 stores `discount or 1.0`; of the tasks only lqr terminates); and the episode being collected is sampled as
+    soon as each window is written, as a ring of frames has no episode files to wait for (DrQ-v2 stores an episode
+    when it ends).
 
     The frames are a uint8 tensor on `storage` (the training GPU when they fit there, see buffer_device; else host
     memory); the rest (about 0.3% of the bytes) stays in numpy on the host, where sampling and the index arithmetic
@@ -937,6 +910,27 @@ def check_args(args: Args) -> None:
             "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
             file=sys.stderr,
         )
+
+
+def import_dm_control():
+    """mujoco and dm_control load their OpenGL backend at import, so a missing one fails here; they are
+    imported here rather than at the top so that the failure gets its one sentence."""
+    try:
+        from dm_control import manipulation, suite
+    except (ImportError, OSError, RuntimeError, AttributeError) as e:
+        raise ConfigError(GL_HELP.format(error=f"{type(e).__name__}: {e}")) from e
+    return suite, manipulation
+
+
+def dmc_tasks() -> dict[str, tuple[str, str]]:
+    """--env-id -> (domain, task): every suite task as domain_task (suite.ALL_TASKS, as DrQ-v2 accepts: the
+    BENCHMARKING set plus the extra quadruped, dog, ... tasks; ball_in_cup_catch also as DrQ-v2's cup_catch),
+    and the manipulation task reach_duplo (dm_control's reach_duplo_vision)."""
+    suite, _ = import_dm_control()
+    tasks = {f"{domain}_{task}": (domain, task) for domain, task in suite.ALL_TASKS}
+    tasks["cup_catch"] = ("ball_in_cup", "catch")
+    tasks["reach_duplo"] = ("manipulation", "reach_duplo_vision")
+    return tasks
 
 
 GL_HELP = (
