@@ -16,6 +16,7 @@ import gymnasium as gym
 import pytest
 import torch
 from conftest import ROOT, load_script
+from torch._dynamo.eval_frame import _debug_get_cache_entry_list
 from torch._dynamo.utils import counters
 
 SPACES = SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (3,)), action_space=gym.spaces.Box(-1, 1, (2,)))
@@ -168,7 +169,6 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
     # bugs caught: a set_mode that dynamo cannot trace (a graph break per pass), a step whose compiled graph depends on
     # what the previous step or an evaluation left behind (a recompile whenever they differ), an optimizer step inside
     # the graph (graph breaks), a backward left out of the graph, compiled steps that compute something else than eager
-    m = script(name)
     norms = {"actor_norm": "bn", "critic_norm": "bn"} if name == "crossq" else {}  # brn: test_batch_renorm_recompiles_once
     eager, compiled = agent(name, actor_modes, critic_modes, **norms), agent(name, actor_modes, critic_modes, **norms)
     # aot_eager (AOTAutograd's functionalization, what inductor compiles) for MA-BN's modes; dynamo alone for the others
@@ -179,11 +179,8 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
         passes, eager_passes = sac_steps(compiled, True, backend), sac_steps(eager, False)
     elif name == "crossq":
         passes, eager_passes = crossq_steps(compiled, True, backend), crossq_steps(eager, False)
-    elif name == "ddpg":
-        passes, eager_passes = ddpg_steps(compiled, True, backend), ddpg_steps(eager, False)
     else:
-        passes = (m.compile_passes(m.critic_passes, backend=backend), m.compile_passes(m.actor_passes, backend=backend))
-        eager_passes = (m.critic_passes, m.actor_passes)
+        passes, eager_passes = ddpg_steps(compiled, True, backend), ddpg_steps(eager, False)
     warm = {}
     torch.manual_seed(1)
     expected = train(name, eager, eager_passes, range(STEPS), torch.Generator().manual_seed(2))
@@ -284,7 +281,8 @@ def frames(shape: tuple[int, ...], g: torch.Generator) -> torch.Tensor:
 
 def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
     # bugs caught: DrQ-v2's exploration std (a new float every step) read as a constant (a recompile per step), the
-    # encoder's pass or a step's passes breaking the graph, compiled passes that compute something else than eager
+    # encoder's pass or a step's passes breaking the graph, compiled passes that compute something else than eager,
+    # update_steps leaving a pass eager under --compile
     m = script("drqv2")
     obs_shape, act_dim = (9, 16, 16), 2
     args = m.Args(batch_size=B, feature_dim=6, actor_hidden=(8,), critic_hidden=(8,), env_id="cartpole_swingup", critic_modes="ETT")
@@ -294,10 +292,9 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
     for kind in ("eager", "compiled"):
         torch.manual_seed(0)
         nets = m.make_nets(obs_shape, act_dim, args, torch.device("cpu"))
-        optimizers = {k: torch.optim.SGD(getattr(nets, k).parameters(), lr=1e-2) for k in ("encoder", "actor", "critic")}
-        passes = (m.encode, m.critic_passes, m.actor_passes)
-        if kind == "compiled":
-            passes = tuple(m.compile_passes(p, backend="aot_eager") for p in passes)
+        optimizers = m.Optimizers(*(torch.optim.SGD(getattr(nets, k).parameters(), lr=1e-2) for k in m.Optimizers._fields))
+        compiled = dataclasses.replace(args, compile=kind == "compiled")
+        update_critic, update_actor = m.update_steps(nets, optimizers, compiled, backend="aot_eager")
         g, out = torch.Generator().manual_seed(1), []
         torch.manual_seed(2)
         for step in range(6):
@@ -309,11 +306,16 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
                 frames(obs_shape, g),
             )
             m.set_mode(nets.actor, "E")  # acting
-            out.append(m.update(data, None, nets, 1.0 - 0.1 * step, optimizers, args, passes))
+            std = 1.0 - 0.1 * step
+            h, metrics = update_critic(data, std)
+            out.append(metrics | update_actor(h, data, None, std))
+            m.update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
             if step == 1:
                 warm.update(counters["stats"])
         runs[kind] = (out, nets)
     assert not counters["graph_break"], dict(counters["graph_break"])
+    for f in (m.encode, m.critic_loss, m.actor_loss):  # each compiled by update_steps under --compile
+        assert _debug_get_cache_entry_list(f.__code__), f"{f.__name__} ran eagerly"
     assert counters["stats"]["unique_graphs"] == warm["unique_graphs"], "a recompile after the first updates"
     assert_same_run(runs["eager"][0], runs["compiled"][0], runs["eager"][1], runs["compiled"][1])
 
