@@ -366,173 +366,14 @@ def entropy_penalty(entropy: torch.Tensor, old_entropy: torch.Tensor, beta: floa
 
 
 class Batch(NamedTuple):
+    """Transitions as ReplayBuffer (below main) gathers them."""
+
     obs: torch.Tensor  # uint8 [B, 4, H, W], s_t
     actions: torch.Tensor  # int64 [B]
     returns: torch.Tensor  # sum_{k<m} gamma^k r_{t+k}, with m <= n cut at the episode's end
     next_obs: torch.Tensor  # uint8 [B, 4, H, W], s_{t+m}
     discounts: torch.Tensor  # gamma^m, or 0 when the window ends in a termination
     old_entropy: torch.Tensor  # the acting policy's entropy at s_t, recorded at collection time
-
-
-GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
-
-
-def buffer_device(nbytes: int, device: torch.device, mem_get_info=None) -> torch.device:
-    """Where a replay buffer's `nbytes` of frames live: on the training device when it is a GPU with GPU_BUFFER_SHARE
-    of its free memory to spare for them (batches are then gathered there), else in host memory (batches are gathered
-    there and copied over). `mem_get_info` stands in for torch.cuda.mem_get_info in tests."""
-    if device.type != "cuda":
-        return torch.device("cpu")
-    free, _ = (mem_get_info or torch.cuda.mem_get_info)(device)
-    return device if nbytes <= GPU_BUFFER_SHARE * free else torch.device("cpu")
-
-
-def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
-    """x on `device` without making the host wait: from host memory to a GPU through pinned (page-locked) memory and a
-    non-blocking copy; a tensor already on `device` as it is."""
-    if x.device.type != "cpu" or device.type == "cpu":
-        return x.to(device)
-    staged = torch.empty(x.shape, dtype=x.dtype, pin_memory=device.type == "cuda")
-    return staged.copy_(x).to(device, non_blocking=True)
-
-
-class ReplayBuffer:
-    """A ring of frames, each frame stored once (uint8); frame stacks and n-step returns are rebuilt by
-    index and never cross an episode's boundary.
-
-    Slot p holds the newest frame of one observation and, when an action was taken there, the transition
-    from it. An episode of T steps takes T + 1 slots: its last slot is the final observation, kept so that a
-    truncated episode bootstraps from its real last state; it is never sampled as a transition. Stacks at
-    an episode's start repeat its first frame, as FrameStackObservation pads. Slots are counted absolutely
-    (they never wrap); transition k lives at slot trans_slot[k % size], and the sampleable transitions are a
-    contiguous range of k tracked on the host, so sampling needs no device sync and no rejection.
-
-    Every tensor lives on `storage` (the training GPU when it holds them, see buffer_device; else host memory) and
-    batches go to `device`. k is drawn on the host (torch's CPU generator, so the batches do not depend on where the
-    buffer lives), its slots are one copy to `storage`, and the index arithmetic and the gather run there; from host
-    memory to a GPU, the frames are gathered into pinned memory and every copy is non-blocking.
-    """
-
-    TENSORS = ("frames", "first", "actions", "rewards", "terminations", "ends", "entropies")  # what a checkpoint saves (and trans_slot)
-    COUNTERS = ("written", "episode_first", "transitions", "lo", "hi")
-
-    def __init__(
-        self, size: int, frame_shape: tuple[int, ...], n_step: int, gamma: float, device: torch.device, storage: torch.device | None = None
-    ):
-        self.size, self.n_step, self.device = size, n_step, device
-        self.storage = storage = device if storage is None else storage
-        self.frames = torch.zeros(size, *frame_shape, dtype=torch.uint8, device=storage)
-        self.first = torch.zeros(size, dtype=torch.int64, device=storage)  # absolute slot of the episode's first frame
-        self.actions = torch.zeros(size, dtype=torch.int64, device=storage)
-        self.rewards = torch.zeros(size, device=storage)
-        self.terminations = torch.zeros(size, device=storage)
-        self.ends = torch.zeros(size, device=storage)  # 1 where the transition ends its episode (termination or truncation)
-        self.entropies = torch.zeros(size, device=storage)
-        self.trans_slot_host = np.zeros(size, dtype=np.int64)  # absolute slot of transition k, at k % size
-        self.discount_powers = gamma ** torch.arange(n_step + 1, device=storage, dtype=torch.float32)
-        self.written = 0  # absolute slots written
-        self.episode_first = 0
-        self.transitions, self.lo, self.hi = 0, 0, 0  # transitions stored; sampleable ones are [lo, hi)
-
-    @property
-    def nbytes(self) -> int:
-        return sum(getattr(self, k).nbytes for k in self.TENSORS) + self.trans_slot_host.nbytes
-
-    def __len__(self) -> int:
-        return self.hi - self.lo
-
-    def _write_frame(self, frame: np.ndarray) -> None:
-        p = self.written % self.size
-        # on a GPU, neither waits for it: a non-blocking copy (the driver stages the frame) and a fill kernel (x[p] = v
-        # copies a CPU scalar and syncs in recent torch, pytorch#186482; x[p : p + 1] = v is a fill)
-        self.frames[p].copy_(torch.as_tensor(frame), non_blocking=True)
-        self.first[p : p + 1] = self.episode_first
-        self.written += 1
-        self._advance()
-
-    def _advance(self) -> None:
-        """A transition is sampleable once its stack's oldest frame is live and its n-step window written."""
-        while self.lo < self.transitions and self.trans_slot_host[self.lo % self.size] < self.written - self.size + FRAME_STACK - 1:
-            self.lo += 1
-        while self.hi < self.transitions and self.trans_slot_host[self.hi % self.size] <= self.written - 1 - self.n_step:
-            self.hi += 1
-        self.hi = max(self.hi, self.lo)
-
-    def start(self, frame: np.ndarray) -> None:
-        """The first observation's newest frame of a new episode."""
-        self.episode_first = self.written
-        self._write_frame(frame)
-
-    def add(self, action: int, reward: float, terminated: bool, ended: bool, entropy: torch.Tensor | float, next_frame: np.ndarray) -> None:
-        """The transition from the last written observation, and the next observation's newest frame.
-        `ended` is termination or truncation; a truncated step bootstraps from `next_frame`."""
-        i = self.written - 1
-        p = i % self.size
-        self.actions[p : p + 1] = action  # slices: on a GPU, fill kernels that do not sync (see _write_frame)
-        self.rewards[p : p + 1] = float(reward)
-        self.terminations[p : p + 1] = float(terminated)
-        self.ends[p : p + 1] = float(ended)
-        self.entropies[p : p + 1] = entropy
-        self.trans_slot_host[self.transitions % self.size] = i
-        self.transitions += 1
-        self._write_frame(next_frame)
-
-    def stacks(self, slots: torch.Tensor) -> torch.Tensor:
-        """The frame stacks [B, 4, H, W] of absolute slots [B] (on the buffer's storage), padded with the episode's
-        first frame, on the training device."""
-        offsets = torch.arange(FRAME_STACK - 1, -1, -1, device=self.storage)
-        idx = torch.maximum(slots[:, None] - offsets, self.first[slots % self.size][:, None]) % self.size
-        pinned = self.storage.type == "cpu" and self.device.type == "cuda"  # a host gather bound for a GPU
-        out = torch.empty((idx.numel(), *self.frames.shape[1:]), dtype=torch.uint8, device=self.storage, pin_memory=pinned)
-        torch.index_select(self.frames, 0, idx.view(-1), out=out)
-        return out.to(self.device, non_blocking=True).view(*idx.shape, *self.frames.shape[1:])
-
-    def gather(self, slots: torch.Tensor) -> Batch:
-        """Transitions at absolute slots [B] (host or storage) with their n-step returns, cut at the episode's end,
-        on the training device."""
-        slots = to_device(slots, self.storage)
-        window = (slots[:, None] + torch.arange(self.n_step, device=self.storage)) % self.size
-        ends = self.ends[window]
-        alive = torch.cat([torch.ones_like(ends[:, :1]), torch.cumprod(1 - ends, 1)[:, :-1]], 1)
-        returns = (alive * self.discount_powers[: self.n_step] * self.rewards[window]).sum(1)
-        steps = alive.sum(1).long()
-        terminated = self.terminations[(slots + steps - 1) % self.size]
-        discounts = self.discount_powers[steps] * (1 - terminated)
-        p = slots % self.size
-        values = (self.actions[p], returns, discounts, self.entropies[p])
-        actions, returns, discounts, entropies = (to_device(v, self.device) for v in values)
-        return Batch(self.stacks(slots), actions, returns, self.stacks(slots + steps), discounts, entropies)
-
-    def end_episode(self) -> None:
-        """End the episode being collected as a truncation, for a resumed run whose env restarts: its last
-        transition bootstraps from its real last frame and no n-step window runs into the next episode."""
-        if self.episode_first < self.written - 1:
-            self.ends[(self.written - 2) % self.size] = 1.0
-
-    def state_dict(self) -> dict:
-        """The written slots only."""
-        n = min(self.written, self.size)
-        tensors = {k: filled_part(getattr(self, k), n) for k in self.TENSORS} | {"trans_slot": filled_part(self.trans_slot_host, n)}
-        return {k: getattr(self, k) for k in self.COUNTERS} | tensors
-
-    def load_state_dict(self, state: dict) -> None:
-        for k in self.COUNTERS:
-            setattr(self, k, state[k])
-        for k in self.TENSORS:
-            getattr(self, k)[: len(state[k])] = state[k]
-        self.trans_slot_host[: len(state["trans_slot"])] = state["trans_slot"].numpy()
-
-    def sample_slots(self, n: int) -> torch.Tensor:
-        """n absolute slots of sampleable transitions, uniform, on the host."""
-        k = torch.randint(self.lo, self.hi, (n,))
-        return torch.from_numpy(self.trans_slot_host)[k % self.size]
-
-    def sample(self, n: int) -> Batch:
-        return self.gather(self.sample_slots(n))
-
-    def sampleable_slots(self) -> np.ndarray:
-        """Absolute slots of every sampleable transition (for tests and inspection)."""
-        return self.trans_slot_host[np.arange(self.lo, self.hi) % self.size]
 
 
 def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
@@ -871,6 +712,167 @@ def main(args: Args) -> dict:
     for e in (env, eval_env, bias_env):
         e.close()
     return run.summary
+
+
+GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
+
+
+def buffer_device(nbytes: int, device: torch.device, mem_get_info=None) -> torch.device:
+    """Where a replay buffer's `nbytes` of frames live: on the training device when it is a GPU with GPU_BUFFER_SHARE
+    of its free memory to spare for them (batches are then gathered there), else in host memory (batches are gathered
+    there and copied over). `mem_get_info` stands in for torch.cuda.mem_get_info in tests."""
+    if device.type != "cuda":
+        return torch.device("cpu")
+    free, _ = (mem_get_info or torch.cuda.mem_get_info)(device)
+    return device if nbytes <= GPU_BUFFER_SHARE * free else torch.device("cpu")
+
+
+def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """x on `device` without making the host wait: from host memory to a GPU through pinned (page-locked) memory and a
+    non-blocking copy; a tensor already on `device` as it is."""
+    if x.device.type != "cpu" or device.type == "cpu":
+        return x.to(device)
+    staged = torch.empty(x.shape, dtype=x.dtype, pin_memory=device.type == "cuda")
+    return staged.copy_(x).to(device, non_blocking=True)
+
+
+class ReplayBuffer:
+    """A ring of frames, each frame stored once (uint8); frame stacks and n-step returns are rebuilt by
+    index and never cross an episode's boundary.
+
+    Slot p holds the newest frame of one observation and, when an action was taken there, the transition
+    from it. An episode of T steps takes T + 1 slots: its last slot is the final observation, kept so that a
+    truncated episode bootstraps from its real last state; it is never sampled as a transition. Stacks at
+    an episode's start repeat its first frame, as FrameStackObservation pads. Slots are counted absolutely
+    (they never wrap); transition k lives at slot trans_slot[k % size], and the sampleable transitions are a
+    contiguous range of k tracked on the host, so sampling needs no device sync and no rejection.
+
+    Every tensor lives on `storage` (the training GPU when it holds them, see buffer_device; else host memory) and
+    batches go to `device`. k is drawn on the host (torch's CPU generator, so the batches do not depend on where the
+    buffer lives), its slots are one copy to `storage`, and the index arithmetic and the gather run there; from host
+    memory to a GPU, the frames are gathered into pinned memory and every copy is non-blocking.
+    """
+
+    TENSORS = ("frames", "first", "actions", "rewards", "terminations", "ends", "entropies")  # what a checkpoint saves (and trans_slot)
+    COUNTERS = ("written", "episode_first", "transitions", "lo", "hi")
+
+    def __init__(
+        self, size: int, frame_shape: tuple[int, ...], n_step: int, gamma: float, device: torch.device, storage: torch.device | None = None
+    ):
+        self.size, self.n_step, self.device = size, n_step, device
+        self.storage = storage = device if storage is None else storage
+        self.frames = torch.zeros(size, *frame_shape, dtype=torch.uint8, device=storage)
+        self.first = torch.zeros(size, dtype=torch.int64, device=storage)  # absolute slot of the episode's first frame
+        self.actions = torch.zeros(size, dtype=torch.int64, device=storage)
+        self.rewards = torch.zeros(size, device=storage)
+        self.terminations = torch.zeros(size, device=storage)
+        self.ends = torch.zeros(size, device=storage)  # 1 where the transition ends its episode (termination or truncation)
+        self.entropies = torch.zeros(size, device=storage)
+        self.trans_slot_host = np.zeros(size, dtype=np.int64)  # absolute slot of transition k, at k % size
+        self.discount_powers = gamma ** torch.arange(n_step + 1, device=storage, dtype=torch.float32)
+        self.written = 0  # absolute slots written
+        self.episode_first = 0
+        self.transitions, self.lo, self.hi = 0, 0, 0  # transitions stored; sampleable ones are [lo, hi)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, k).nbytes for k in self.TENSORS) + self.trans_slot_host.nbytes
+
+    def __len__(self) -> int:
+        return self.hi - self.lo
+
+    def _write_frame(self, frame: np.ndarray) -> None:
+        p = self.written % self.size
+        # on a GPU, neither waits for it: a non-blocking copy (the driver stages the frame) and a fill kernel (x[p] = v
+        # copies a CPU scalar and syncs in recent torch, pytorch#186482; x[p : p + 1] = v is a fill)
+        self.frames[p].copy_(torch.as_tensor(frame), non_blocking=True)
+        self.first[p : p + 1] = self.episode_first
+        self.written += 1
+        self._advance()
+
+    def _advance(self) -> None:
+        """A transition is sampleable once its stack's oldest frame is live and its n-step window written."""
+        while self.lo < self.transitions and self.trans_slot_host[self.lo % self.size] < self.written - self.size + FRAME_STACK - 1:
+            self.lo += 1
+        while self.hi < self.transitions and self.trans_slot_host[self.hi % self.size] <= self.written - 1 - self.n_step:
+            self.hi += 1
+        self.hi = max(self.hi, self.lo)
+
+    def start(self, frame: np.ndarray) -> None:
+        """The first observation's newest frame of a new episode."""
+        self.episode_first = self.written
+        self._write_frame(frame)
+
+    def add(self, action: int, reward: float, terminated: bool, ended: bool, entropy: torch.Tensor | float, next_frame: np.ndarray) -> None:
+        """The transition from the last written observation, and the next observation's newest frame.
+        `ended` is termination or truncation; a truncated step bootstraps from `next_frame`."""
+        i = self.written - 1
+        p = i % self.size
+        self.actions[p : p + 1] = action  # slices: on a GPU, fill kernels that do not sync (see _write_frame)
+        self.rewards[p : p + 1] = float(reward)
+        self.terminations[p : p + 1] = float(terminated)
+        self.ends[p : p + 1] = float(ended)
+        self.entropies[p : p + 1] = entropy
+        self.trans_slot_host[self.transitions % self.size] = i
+        self.transitions += 1
+        self._write_frame(next_frame)
+
+    def stacks(self, slots: torch.Tensor) -> torch.Tensor:
+        """The frame stacks [B, 4, H, W] of absolute slots [B] (on the buffer's storage), padded with the episode's
+        first frame, on the training device."""
+        offsets = torch.arange(FRAME_STACK - 1, -1, -1, device=self.storage)
+        idx = torch.maximum(slots[:, None] - offsets, self.first[slots % self.size][:, None]) % self.size
+        pinned = self.storage.type == "cpu" and self.device.type == "cuda"  # a host gather bound for a GPU
+        out = torch.empty((idx.numel(), *self.frames.shape[1:]), dtype=torch.uint8, device=self.storage, pin_memory=pinned)
+        torch.index_select(self.frames, 0, idx.view(-1), out=out)
+        return out.to(self.device, non_blocking=True).view(*idx.shape, *self.frames.shape[1:])
+
+    def gather(self, slots: torch.Tensor) -> Batch:
+        """Transitions at absolute slots [B] (host or storage) with their n-step returns, cut at the episode's end,
+        on the training device."""
+        slots = to_device(slots, self.storage)
+        window = (slots[:, None] + torch.arange(self.n_step, device=self.storage)) % self.size
+        ends = self.ends[window]
+        alive = torch.cat([torch.ones_like(ends[:, :1]), torch.cumprod(1 - ends, 1)[:, :-1]], 1)
+        returns = (alive * self.discount_powers[: self.n_step] * self.rewards[window]).sum(1)
+        steps = alive.sum(1).long()
+        terminated = self.terminations[(slots + steps - 1) % self.size]
+        discounts = self.discount_powers[steps] * (1 - terminated)
+        p = slots % self.size
+        values = (self.actions[p], returns, discounts, self.entropies[p])
+        actions, returns, discounts, entropies = (to_device(v, self.device) for v in values)
+        return Batch(self.stacks(slots), actions, returns, self.stacks(slots + steps), discounts, entropies)
+
+    def end_episode(self) -> None:
+        """End the episode being collected as a truncation, for a resumed run whose env restarts: its last
+        transition bootstraps from its real last frame and no n-step window runs into the next episode."""
+        if self.episode_first < self.written - 1:
+            self.ends[(self.written - 2) % self.size] = 1.0
+
+    def state_dict(self) -> dict:
+        """The written slots only."""
+        n = min(self.written, self.size)
+        tensors = {k: filled_part(getattr(self, k), n) for k in self.TENSORS} | {"trans_slot": filled_part(self.trans_slot_host, n)}
+        return {k: getattr(self, k) for k in self.COUNTERS} | tensors
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in self.COUNTERS:
+            setattr(self, k, state[k])
+        for k in self.TENSORS:
+            getattr(self, k)[: len(state[k])] = state[k]
+        self.trans_slot_host[: len(state["trans_slot"])] = state["trans_slot"].numpy()
+
+    def sample_slots(self, n: int) -> torch.Tensor:
+        """n absolute slots of sampleable transitions, uniform, on the host."""
+        k = torch.randint(self.lo, self.hi, (n,))
+        return torch.from_numpy(self.trans_slot_host)[k % self.size]
+
+    def sample(self, n: int) -> Batch:
+        return self.gather(self.sample_slots(n))
+
+    def sampleable_slots(self) -> np.ndarray:
+        """Absolute slots of every sampleable transition (for tests and inspection)."""
+        return self.trans_slot_host[np.arange(self.lo, self.hi) % self.size]
 
 
 class ConfigError(ValueError):
