@@ -168,20 +168,27 @@ def test_actor_and_temperature_losses_and_diagnostics(actor_modes, critic_modes,
     torch.testing.assert_close(qf.critic_i_batch, torch.cat([obs, a_c], 1))
 
 
+def assert_sample_is(by_hand, actor: nn.Module, obs: torch.Tensor, log_std_shift: tuple[float, float]) -> torch.Tensor:
+    """Shift the actor's two raw log stds, then require its sample (action and log pi) to be `by_hand`'s with the
+    same noise; returns the action."""
+    with torch.no_grad():
+        actor.net.net[-1].bias[0, 2:] += torch.tensor([[log_std_shift[0]], [log_std_shift[1]]])
+    torch.manual_seed(3)
+    action, log_pi = actor.sample(obs)
+    torch.manual_seed(3)
+    want_action, want_log_pi = by_hand(actor, obs, "E", script_noise())
+    torch.testing.assert_close(action, want_action)
+    torch.testing.assert_close(log_pi, want_log_pi)
+    return action
+
+
 def test_actor_sample_and_deterministic_action_are_cleanrls():
     # bugs caught: log std clamped instead of tanh-squashed into [-5, 2]; the action bias or scale dropped; the
     # tanh correction without the scale; the deterministic action not squashed
     args = tiny_args(actor_norm="none")
     actor, _, _ = make_nets(args)
-    with torch.no_grad():
-        actor.net.net[-1].bias[0, 2:] += torch.tensor([[0.5], [-3.0]])  # raw log stds inside [-5, 2]: a clamp keeps them
     obs = torch.randn(B, 3)
-    torch.manual_seed(3)
-    action, log_pi = actor.sample(obs)
-    torch.manual_seed(3)
-    want_action, want_log_pi = sample_by_hand(actor, obs, "E", script_noise())
-    torch.testing.assert_close(action, want_action)
-    torch.testing.assert_close(log_pi, want_log_pi)
+    action = assert_sample_is(sample_by_hand, actor, obs, (0.5, -3.0))  # raw log stds inside [-5, 2]: a clamp keeps them
     mean = mlp_by_hand(actor.net, obs, "E")[0, :, :2]
     torch.testing.assert_close(actor.deterministic(obs), torch.tanh(mean) * (HIGH - LOW) / 2 + (HIGH + LOW) / 2)
     assert torch.all((action >= LOW) & (action <= HIGH))
@@ -480,15 +487,8 @@ def test_sbx_actor_clips_the_log_std_and_takes_log_pi_of_the_unit_action():
     # the bounds ignored (CleanRL's -5 kept: a raw log std of -8 is then -5)
     args = tiny_args(actor_norm="none", **SBX_ACTOR)
     actor, _, _ = make_nets(args)
-    with torch.no_grad():
-        actor.net.net[-1].bias[0, 2:] += torch.tensor([[3.0], [-8.0]])  # one log std above 2, one below -5
     obs = torch.randn(B, 3)
-    torch.manual_seed(3)
-    action, log_pi = actor.sample(obs)
-    torch.manual_seed(3)
-    want_action, want_log_pi = sample_by_hand_sbx(actor, obs, "E", script_noise())
-    torch.testing.assert_close(action, want_action)
-    torch.testing.assert_close(log_pi, want_log_pi)
+    assert_sample_is(sample_by_hand_sbx, actor, obs, (3.0, -8.0))  # one raw log std above 2, one below -5
     assert (actor(obs)[1][:, 0] == 2).all()  # clipped at the upper bound
 
 
