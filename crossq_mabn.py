@@ -453,7 +453,7 @@ def evaluate(actor: Actor, env: gym.Env, episodes: int, device: torch.device, st
         obs, _ = env.reset()
         ret, done = 0.0, False
         while not done:
-            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])[0].cpu().numpy()
             obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action))
             ret += float(reward)
             done = terminated or truncated
@@ -485,7 +485,7 @@ def estimate_soft_q_bias(
         obs, _ = env.reset(seed=env_seed if n == 0 else None)
         rewards, log_pis, done = [], [], False
         while not done:
-            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], generator)
+            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None], generator)
             if len(rewards) < SOFT_Q_BIAS_CUTOFF:
                 all_obs.append(obs.ravel())
                 all_actions.append(action[0])  # in [-1, 1], as the critic sees actions
@@ -498,7 +498,7 @@ def estimate_soft_q_bias(
         n += len(all_g[-1])
         if stop is not None and stop.received:
             return {}
-    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
+    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.get_default_dtype(), device=device)
     q = qf.critic_i_q(obs, torch.stack(all_actions), args.critic_modes[0]).mean(0)
     return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
 
@@ -553,7 +553,7 @@ def main(args: Args) -> dict:
             else:
                 set_mode(actor, "E")
                 with torch.no_grad():
-                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])
                 action = action[0].cpu().numpy()
                 if not np.isfinite(action).all():  # on the host anyway: a NaN policy stops here, not in the simulator
                     run.diverged(global_step, "the policy's action")

@@ -159,8 +159,8 @@ class Actor(nn.Module):
         obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
         self.net = MLP(obs_dim, hidden, act_dim, norm)
         high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
-        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
-        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
+        self.register_buffer("action_scale", ((high - low) / 2).to(torch.get_default_dtype()), persistent=False)
+        self.register_buffer("action_bias", ((high + low) / 2).to(torch.get_default_dtype()), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs)[0]) * self.action_scale + self.action_bias
@@ -365,7 +365,7 @@ def evaluate(
         obs, _ = env.reset()
         rewards, done = [], False
         while not done:
-            action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            action = actor(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])[0].cpu().numpy()
             all_obs.append(obs.ravel())
             all_actions.append(action)
             obs, reward, terminated, truncated, _ = env.step(action)
@@ -377,8 +377,8 @@ def evaluate(
             break
     metrics = {"eval/episodic_return": float(np.mean(episode_returns))}
     if args.critic_modes[0] == "E" or qf.critic_i_batch is not None:  # in T, Critic-I must have run once
-        obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
-        actions = torch.as_tensor(np.asarray(all_actions), dtype=torch.float32, device=device)
+        obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.get_default_dtype(), device=device)
+        actions = torch.as_tensor(np.asarray(all_actions), dtype=torch.get_default_dtype(), device=device)
         metrics |= q_bias(qf.critic_i_q(obs, actions, args.critic_modes[0]).cpu().numpy(), np.concatenate(all_g))
     return metrics
 
@@ -399,8 +399,8 @@ def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: 
     axis = np.linspace(-1.0, 1.0, LQR_GRID)
     s, a = np.meshgrid(axis, axis, indexing="ij")  # [s index, a index]
     q_star = lqr_q_star(s, a, args.gamma)
-    grid_s = torch.as_tensor(s.reshape(-1, 1), dtype=torch.float32, device=device)
-    grid_a = torch.as_tensor(a.reshape(-1, 1), dtype=torch.float32, device=device)
+    grid_s = torch.as_tensor(s.reshape(-1, 1), dtype=torch.get_default_dtype(), device=device)
+    grid_a = torch.as_tensor(a.reshape(-1, 1), dtype=torch.get_default_dtype(), device=device)
     # The T landscape is the paper's appendix's (Fig. "vis_epoch"): the grid normalized with the batch statistics
     # of the last real Critic-I pass (buffer states, Actor-I's actions, the buffer_x rows), the T-mode estimate
     # that the policy's batch skews and that the actor climbs under Critic-I T; never the grid's own statistics.
@@ -408,7 +408,7 @@ def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: 
     q_t = qf.critic_i_q(grid_s, grid_a, "T").reshape(s.shape).cpu().numpy()
     q_e = qf.critic_i_q(grid_s, grid_a, "E").reshape(s.shape).cpu().numpy()
     set_mode(actor, "E")
-    pi = actor(torch.as_tensor(axis[:, None], dtype=torch.float32, device=device))[:, 0].cpu().numpy()
+    pi = actor(torch.as_tensor(axis[:, None], dtype=torch.get_default_dtype(), device=device))[:, 0].cpu().numpy()
     gain, K = float(axis @ pi / (axis @ axis)), lqr_solution(args.gamma)["K"]
     grids = {"s": s, "a": a, "q_train": q_t, "q_eval": q_e, "q_star": q_star, "policy_s": axis, "policy_a": pi, "optimal_a": -K * axis}
     np.savez(os.path.join(run_dir, f"lqr_landscape_{step}.npz"), step=step, **grids)
@@ -463,7 +463,7 @@ def main(args: Args) -> dict:
             else:
                 set_mode(actor, "E")
                 with torch.no_grad():
-                    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
+                    action = actor(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])[0]
                     action = torch.clamp(action + noise_std * torch.randn_like(action), low, high)
                 action = action.cpu().numpy()
 

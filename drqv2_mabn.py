@@ -270,7 +270,7 @@ class Encoder(nn.Module):
         self.apply(weight_init)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.convnet(obs.float() / 255.0 - 0.5).flatten(1)
+        return self.convnet(obs.to(torch.get_default_dtype()) / 255.0 - 0.5).flatten(1)
 
 
 def trunk(repr_dim: int, feature_dim: int) -> nn.Sequential:
@@ -765,7 +765,7 @@ class FrameReplayBuffer:
         stacks = torch.empty((len(idx), *self.frames.shape[1:]), dtype=torch.uint8, device=self.frames.device, pin_memory=pinned)
         torch.index_select(self.frames, 0, idx, out=stacks)
         obs, next_obs = stacks.to(device, non_blocking=True).view(2, len(j), -1, *self.frames.shape[2:])
-        values = to_device(torch.from_numpy(values), device)
+        values = to_device(torch.from_numpy(values).to(torch.get_default_dtype()), device)
         act_dim = self.actions.shape[1]
         return Batch(obs, values[:, :act_dim], values[:, act_dim], values[:, act_dim + 1], next_obs)
 

@@ -187,8 +187,8 @@ class Actor(nn.Module):
         obs_dim, act_dim = math.prod(env.observation_space.shape), math.prod(env.action_space.shape)
         self.net = MLP(obs_dim, hidden, 2 * act_dim, norm)
         high, low = torch.as_tensor(env.action_space.high), torch.as_tensor(env.action_space.low)
-        self.register_buffer("action_scale", ((high - low) / 2).float(), persistent=False)
-        self.register_buffer("action_bias", ((high + low) / 2).float(), persistent=False)
+        self.register_buffer("action_scale", ((high - low) / 2).to(torch.get_default_dtype()), persistent=False)
+        self.register_buffer("action_bias", ((high + low) / 2).to(torch.get_default_dtype()), persistent=False)
         self.log_std_bounds, self.log_std_clip, self.unit_log_prob = log_std_bounds, log_std_clip, log_prob == "sbx"
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -439,7 +439,7 @@ def evaluate(actor: Actor, env: gym.Env, episodes: int, device: torch.device, st
         obs, _ = env.reset()
         ret, done = 0.0, False
         while not done:
-            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])[0].cpu().numpy()
             obs, reward, terminated, truncated, _ = env.step(action)
             ret += float(reward)
             done = terminated or truncated
@@ -471,7 +471,7 @@ def estimate_soft_q_bias(
         obs, _ = env.reset(seed=env_seed if n == 0 else None)
         rewards, log_pis, done = [], [], False
         while not done:
-            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], generator)
+            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None], generator)
             if len(rewards) < SOFT_Q_BIAS_CUTOFF:
                 all_obs.append(obs.ravel())
                 all_actions.append(action[0])
@@ -484,7 +484,7 @@ def estimate_soft_q_bias(
         n += len(all_g[-1])
         if stop is not None and stop.received:
             return {}
-    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.float32, device=device)
+    obs = torch.as_tensor(np.asarray(all_obs), dtype=torch.get_default_dtype(), device=device)
     q = qf.critic_i_q(obs, torch.stack(all_actions), args.critic_modes[0]).mean(0)
     return soft_q_bias(q.cpu().numpy(), np.concatenate(all_g))
 
@@ -540,7 +540,7 @@ def main(args: Args) -> dict:
             else:
                 set_mode(actor, "E")
                 with torch.no_grad():
-                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+                    action, _ = actor.sample(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])
                 action = action[0].cpu().numpy()
 
             next_obs, reward, terminated, truncated, info = env.step(action)

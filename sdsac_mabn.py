@@ -297,7 +297,7 @@ class Encoder(nn.Module):
             self.out_dim = self.net(torch.zeros(1, *obs_shape)).shape[1]
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs.float() / 255.0)  # the authors' code feeds raw 0-255 pixels (module docstring)
+        return self.net(obs.to(torch.get_default_dtype()) / 255.0)  # the authors' code feeds raw 0-255 pixels (module docstring)
 
 
 class Actor(nn.Module):
@@ -472,8 +472,8 @@ def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature
     # one-hot action drawn with those probabilities, so a policy equal to the behaviour policy gives 0 for
     # both (the variance of the probabilities themselves is not comparable with that of one-hot actions).
     n_actions = probs.shape[-1]
-    rows = probs.detach() if buffer_x is None else torch.cat([probs.detach(), F.one_hot(buffer_x.actions, n_actions).float()])
-    m_c, m_b = rows.mean(0), F.one_hot(data.actions, n_actions).float().mean(0)
+    rows = probs.detach() if buffer_x is None else torch.cat([probs.detach(), F.one_hot(buffer_x.actions, n_actions).to(probs.dtype)])
+    m_c, m_b = rows.mean(0), F.one_hot(data.actions, n_actions).to(probs.dtype).mean(0)
     metrics |= {
         "losses/actor_loss": actor_loss.detach(),
         "losses/entropy": entropy.detach().mean(),
@@ -769,7 +769,7 @@ class ReplayBuffer:
         self.ends = torch.zeros(size, device=storage)  # 1 where the transition ends its episode (termination or truncation)
         self.entropies = torch.zeros(size, device=storage)
         self.trans_slot_host = np.zeros(size, dtype=np.int64)  # absolute slot of transition k, at k % size
-        self.discount_powers = gamma ** torch.arange(n_step + 1, device=storage, dtype=torch.float32)
+        self.discount_powers = gamma ** torch.arange(n_step + 1, device=storage, dtype=torch.get_default_dtype())
         self.written = 0  # absolute slots written
         self.episode_first = 0
         self.transitions, self.lo, self.hi = 0, 0, 0  # transitions stored; sampleable ones are [lo, hi)

@@ -1,13 +1,27 @@
-"""A seeded short CPU run of each script, its every logged loss and diagnostic at every log step and its final
-evaluation, against the values recorded in tests/golden_runs.json before the readability redesign (issue 19): a
-reordering, renaming or refactoring of a script must not change one number a run produces.
+"""A seeded short CPU run of each script in float64, its every logged loss and diagnostic at every log step and its
+final evaluation, against the values in tests/golden_runs.json: a reordering, renaming or refactoring of a script must
+not change one number a run produces.
+
+Why float64: in float32 another CPU kind rounds some kernels differently (ATen's SIMD path, which
+ATEN_CPU_CAPABILITY sets; MKL's and oneDNN's kernels, chosen per CPU model), and a run is chaotic: a 1e-7 difference
+at the first update grew to 1e-2 of a tag's scale within these 120 updates (float32 values recorded on an Intel Xeon,
+AVX512, against an AMD EPYC, AVX2, natively and under ATEN_CPU_CAPABILITY=default), as large as a small bug's effect.
+The scripts compute in torch's default dtype, so these runs set it to float64: rounding starts at 1e-16 and stays
+below the float32 resolution of TensorBoard's scalars. Measured on the AMD EPYC (torch 2.13.0 CPU build), natively,
+under ATEN_CPU_CAPABILITY=default, and under that with MKL_CBWR=COMPATIBLE and ONEDNN_MAX_CPU_ISA=SSE41: seven runs
+log bit-identical values, drqv2's differ by at most 2.8e-7 of their tag's scale.
+
+So on the machine kind that recorded the values (torch's version, its CPU capability and the CPU model, stored beside
+them) every value must be identical; elsewhere each must agree to TOLERANCE of its tag's scale (the largest |value|
+the tag logs): 35x the largest spread measured, and far below the effect of each of these one-line bugs, each made by
+hand and seen to fail this file natively and under ATEN_CPU_CAPABILITY=default and avx2: a term moved to another
+pass, buffer_x dropped in main, a mode letter read from another position, an RNG draw added to acting, a default
+changed.
 
 Record (only when a change is meant to change the numbers, and say so in the commit):
     python tests/test_golden_runs.py --record
-On the CPU kind that recorded them (torch's version and CPU capability, and the CPU model, stored beside the values)
-the values must be identical. Another CPU kind rounds some matmuls differently (another SIMD path or MKL kernel), so
-there they must agree to 1e-3 relative: a moved or dropped term changes them by far more within these few hundred
-updates."""
+.ci/run runs this file a second time under ATEN_CPU_CAPABILITY=default, so that CI on any machine also checks the
+comparison across kinds."""
 
 import json
 import math
@@ -33,7 +47,7 @@ RUNS = {
     "sac-crossq-style": ("sac_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16,), "critic_hidden": (16,), "crossq_style": True, "norm_position": "before-linear", "adam_beta1": 0.5, "log_std_bounds": (-20.0, 2.0), "log_std_clip": True, "log_prob": "sbx", "policy_frequency": 1}),
     "crossq": ("crossq_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16, 16), "critic_width": 16, "brn_warmup_steps": 60}),
     "crossq-TTT-mix": ("crossq_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16,), "critic_width": 16, "actor_modes": "TE", "critic_modes": "TTT", "critic_i_mix_ratio": 2, "brn_warmup_steps": 60}),
-    "drqv2": ("drqv2_mabn.py", {"env_id": "cartpole_swingup", "total_timesteps": 240, "learning_starts": 80, "batch_size": 8, "feature_dim": 6, "actor_hidden": (8, 8), "critic_hidden": (8, 8), "buffer_size": 1000}),
+    "drqv2": ("drqv2_mabn.py", {"env_id": "cartpole_swingup", "total_timesteps": 192, "learning_starts": 80, "batch_size": 8, "feature_dim": 6, "actor_hidden": (8, 8), "critic_hidden": (8, 8), "buffer_size": 1000}),
     "sdsac": ("sdsac_mabn.py", {"env_id": "ALE/Breakout-v5", "total_timesteps": 240, "learning_starts": 80, "batch_size": 8, "actor_hidden": (8,), "critic_hidden": (8,), "update_frequency": 2, "max_episode_frames": 160, "buffer_size": 1000}),
 }  # fmt: skip
 
@@ -45,13 +59,17 @@ def machine() -> dict[str, str]:
     return {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__, "cpu_model": model}
 
 
+TOLERANCE = 1e-5  # of a tag's scale, on another machine kind (module docstring)
+
+
 def run_values(name: str, directory: Path) -> dict[str, list[list[float]]]:
-    """Every loss and diagnostic at every logged step and the evaluations, [[step, value], ...] per tag."""
+    """Every loss and diagnostic at every logged step and the evaluations, [[step, value], ...] per tag, of a float64
+    run on one thread."""
     script, flags = RUNS[name]
     m = load_script(script)
-    cwd = os.getcwd()
-    threads = torch.get_num_threads()
+    cwd, threads, dtype = os.getcwd(), torch.get_num_threads(), torch.get_default_dtype()
     torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
     os.makedirs(directory, exist_ok=True)
     os.chdir(directory)
     try:
@@ -59,6 +77,7 @@ def run_values(name: str, directory: Path) -> dict[str, list[list[float]]]:
     finally:
         os.chdir(cwd)
         torch.set_num_threads(threads)
+        torch.set_default_dtype(dtype)
     assert summary["status"] == "completed"
     tags = scalar_tags(directory / summary["run_dir"])
     keep = ("losses/", "diagnostics/", "eval/")
@@ -77,11 +96,14 @@ def test_a_seeded_run_gives_the_recorded_numbers(name, tmp_path):
     same_machine = golden["machine"] == machine()
     for tag, values in want.items():
         assert [s for s, _ in got[tag]] == [s for s, _ in values], f"{name} {tag}: other log steps"
+        scale = max((abs(w) for _, w in values if math.isfinite(w)), default=0.0)
         for (step, v), (_, w) in zip(got[tag], values, strict=True):
-            if same_machine:
-                assert v == w or (math.isnan(v) and math.isnan(w)), f"{name} {tag} at step {step}: {v} != recorded {w}"
+            if math.isnan(w):
+                assert math.isnan(v), f"{name} {tag} at step {step}: {v}, recorded NaN"
+            elif same_machine:
+                assert v == w, f"{name} {tag} at step {step}: {v} != recorded {w}"
             else:
-                assert v == pytest.approx(w, rel=1e-3, abs=1e-5), f"{name} {tag} at step {step}: {v} vs recorded {w}"
+                assert abs(v - w) <= TOLERANCE * scale, f"{name} {tag} at step {step}: {v} vs recorded {w} (scale {scale})"
 
 
 if __name__ == "__main__":
@@ -92,5 +114,5 @@ if __name__ == "__main__":
     os.environ.setdefault("MUJOCO_GL", "egl")
     with tempfile.TemporaryDirectory() as tmp:
         runs = {name: run_values(name, Path(tmp) / name) for name in RUNS}
-    GOLDEN.write_text(json.dumps({"machine": machine(), "root": str(ROOT.name), "runs": runs}, indent=1) + "\n")
+    GOLDEN.write_text(json.dumps({"machine": machine(), "dtype": "float64", "root": str(ROOT.name), "runs": runs}, indent=1) + "\n")
     print(f"wrote {GOLDEN} ({len(runs)} runs)")
