@@ -32,18 +32,22 @@ x, their converged value is that of their last evaluations, and the cell and leg
 diverged. Unfinished runs (still running, or interrupted) are partial curves: they are left out of
 every figure and table, and both tables name them, unless --include-unfinished. With --baseline
 CONFIG, summary.md ends with a two-sided permutation test of each configuration against that one, per
-env and metric (the converged return and each diagnostic): the p-value is the fraction of the ways to
-split the pooled runs into two groups of the same sizes whose means differ at least as much as the
-observed ones (every split up to 20,000 of them, else 20,000 random ones). With n runs a side, the
-smallest p it can give is 2 / C(2n, n): 0.1 for 3 seeds, 0.008 for 5. --compare FOLDER ... adds the runs of
-other folders to the root's study (figures, tables and tests), e.g. a check's runs beside the cells it changes:
+env and metric (the converged return and each diagnostic), which plot.py also prints: the p-value is the
+fraction of the ways to split the pooled runs into two groups of the same sizes whose means differ at least
+as much as the observed ones (every split up to 20,000 of them, else 20,000 random ones and the observed
+split; scipy.stats.permutation_test). With n runs a side, the smallest p it can give is 2 / C(2n, n): 0.1
+for 3 seeds, 0.008 for 5. Beside each p: the 95% confidence interval of the difference of the means (the
+configuration's minus the baseline's), a percentile bootstrap over seeds, each side's runs resampled on their
+own (scipy.stats.bootstrap, 10,000 resamples, seeded): how large a difference the seeds leave open. With 3-5
+runs a side it is too narrow rather than too wide (a bootstrap sees only the values it has). --compare
+FOLDER ... adds the runs of other folders to the root's study (figures, tables and tests), e.g. a check's runs
+beside the cells it changes:
     python benchmark/plot.py results/lqr-smoothing --compare results/lqr-modes --configs critic-ETT critic-ETT+smooth
 """
 
 import argparse
 import ast
 import dataclasses
-import itertools
 import json
 import math
 import re
@@ -58,6 +62,7 @@ import matplotlib.ticker
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from scipy import stats  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 EVAL = "eval/episodic_return"
@@ -489,43 +494,77 @@ def summary(runs: list[RunData], last: int, train_window: int | None = None) -> 
     return "\n".join(lines)
 
 
+def mean_difference(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(a, axis=axis) - np.mean(b, axis=axis)
+
+
+def abs_mean_difference(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.abs(mean_difference(a, b, axis))
+
+
 def permutation_p(a: list[float], b: list[float], max_splits: int = 20_000) -> float:
-    """Two-sided permutation test of mean(a) - mean(b) (see the module docstring)."""
-    pooled, n = np.asarray(a + b, np.float64), len(a)
-    if math.comb(len(pooled), n) <= max_splits:
-        splits = np.array(list(itertools.combinations(range(len(pooled)), n)))
-    else:
-        rng = np.random.default_rng(0)
-        splits = np.array([rng.permutation(len(pooled))[:n] for _ in range(max_splits)])
-    in_a = np.zeros((len(splits), len(pooled)), bool)
-    in_a[np.arange(len(splits))[:, None], splits] = True
-    diffs = (in_a @ pooled) / n - (~in_a @ pooled) / (len(pooled) - n)
-    observed = abs(np.mean(a) - np.mean(b))
-    return float(np.mean(np.abs(diffs) >= observed * (1 - 1e-12)))
+    """Two-sided permutation test of mean(a) - mean(b) (see the module docstring): |difference| as the statistic,
+    so that unequal sides count the splits as the docstring says (scipy's own two-sided doubles the smaller tail)."""
+    exact = math.comb(len(a) + len(b), len(a)) <= max_splits
+    result = stats.permutation_test(
+        (a, b),
+        abs_mean_difference,
+        vectorized=True,
+        n_resamples=np.inf if exact else max_splits,
+        alternative="greater",
+        rng=np.random.default_rng(0),
+    )
+    return float(result.pvalue)
+
+
+def bootstrap_ci(a: list[float], b: list[float], level: float = 0.95, draws: int = 10_000) -> tuple[float, float]:
+    """The percentile bootstrap interval of mean(a) - mean(b), a's and b's runs resampled apart (module docstring);
+    NaN where a side has one run (nothing to resample)."""
+    if min(len(a), len(b)) < 2:
+        return math.nan, math.nan
+    result = stats.bootstrap(
+        (a, b),
+        mean_difference,
+        vectorized=True,
+        n_resamples=draws,
+        confidence_level=level,
+        method="percentile",
+        rng=np.random.default_rng(0),
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
 
 
 def tests_against(runs: list[RunData], last: int, baseline: str, train_window: int | None = None) -> str:
-    """Markdown: per study, script and env, each configuration's p-value against the baseline's runs, per metric."""
+    """Markdown: per study, script and env, each configuration against the baseline's runs, per metric: the
+    permutation p-value and the bootstrap interval of the difference of the means."""
     lines = [
         f"\n### Permutation tests against {baseline}\n",
-        "Two-sided p-value of the difference of the means (module docstring); n = runs per side.\n",
+        "Two-sided p-value of the difference of the means, and its 95% bootstrap confidence interval "
+        f"(the configuration's mean minus {baseline}'s; module docstring); n = runs per side.\n",
     ]
-    values = {name: value for name, (value, _) in metrics(last, train_window).items()}
+    values = {name: (value, digits) for name, (value, digits) in metrics(last, train_window).items()}
     for (study, script, env_id), group in by(runs, "study", "script", "env_id").items():
         cells = by(group, "config")
         if (baseline,) not in cells:
             continue
-        names = [m for m in values if all(values[m](r) is not None for r in group)]
+        names = [m for m in values if all(values[m][0](r) is not None for r in group)]
         lines += [
             f"{study}: {script}, {env_id}\n",
-            "| config | n | " + " | ".join(f"p, {m}" for m in names) + " |",
-            "|---" * (len(names) + 2) + "|",
+            "| config | n | " + " | ".join(f"p, {m} | 95% CI, {m}" for m in names) + " |",
+            "|---" * (2 * len(names) + 2) + "|",
         ]
         base = cells[(baseline,)]
         for (config,), cell in sorted(cells.items(), key=lambda item: natural(item[0][0])):
-            if config != baseline:
-                p_values = [permutation_p([values[m](r) for r in cell], [values[m](r) for r in base]) for m in names]
-                lines.append(f"| {config} | {len(cell)} vs {len(base)} | " + " | ".join(f"{p:.3g}" for p in p_values) + " |")
+            if config == baseline:
+                continue
+            columns = []
+            for m in names:
+                value, digits = values[m]
+                a, b = [value(r) for r in cell], [value(r) for r in base]
+                low, high = bootstrap_ci(a, b)
+                ci = "n/a" if math.isnan(low) else f"[{low:{digits}}, {high:{digits}}]"
+                columns += [f"{permutation_p(a, b):.3g}", ci]
+            lines.append(f"| {config} | {len(cell)} vs {len(base)} | " + " | ".join(columns) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -556,7 +595,10 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument(
         "--train-window", type=int, help="add the mean return of the training episodes of each run's last STEPS steps to summary.md"
     )
-    parser.add_argument("--baseline", help="a configuration to test every other one against (permutation tests in summary.md)")
+    parser.add_argument(
+        "--baseline",
+        help="a configuration to test every other one against (permutation tests, bootstrap intervals: summary.md)",
+    )
     parser.add_argument(
         "--compare",
         type=Path,
@@ -607,6 +649,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     )
     (out / "table.md").write_text(table(runs, args.last) + note)
     tests = tests_against(runs, args.last, args.baseline, args.train_window) if args.baseline else ""
+    if tests:
+        print(tests)
     (out / "summary.md").write_text(summary(runs, args.last, args.train_window) + tests + note)
     written += [out / "table.md", out / "summary.md"]
     for path in written:

@@ -2,6 +2,7 @@
 
 import copy
 import json
+import math
 import re
 from pathlib import Path
 
@@ -766,12 +767,47 @@ def test_permutation_test_counts_the_splits_and_summary_reports_it(tmp_path):
         fake_run(root, "maze", "ddpg_mabn.py", "Maze-v0", "MA-BN", seed, {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]})
     plot.main([str(root), "--baseline", "Origin"])
     summary = (root / "plots" / "summary.md").read_text()
-    assert "| config | n | p, eval return | p, coverage |" in summary
+    assert "| config | n | p, eval return | 95% CI, eval return | p, coverage | 95% CI, coverage |" in summary
     row = next(li for li in summary.splitlines() if li.startswith("| MA-BN | 3 vs 3 |"))
-    p_return, p_cov = (float(c) for c in row.strip("|").split("|")[2:])
-    assert p_return == pytest.approx(2 / 20)  # fully separated: the observed split and its mirror
-    assert p_cov == pytest.approx(1.0)  # equal means
+    p_return, _, p_cov, _ = (c.strip() for c in row.strip("|").split("|")[2:])
+    assert float(p_return) == pytest.approx(2 / 20)  # fully separated: the observed split and its mirror
+    assert float(p_cov) == pytest.approx(1.0)  # equal means
     assert "| Origin | 3 vs 3 |" not in summary
+
+
+def test_bootstrap_interval_of_the_difference_by_hand_and_in_summary(tmp_path, capsys):
+    # bugs caught: the baseline's mean minus the configuration's (the interval's sign flipped), both sides drawn
+    # from the pooled runs (a permutation's interval, around 0), another level than 95%, the interval of a metric
+    # computed from another metric's values, the tests not printed
+    plot = load_script("benchmark/plot.py")
+    # by hand, 2 vs 2: each side's resampled mean is its low value, its midpoint or its high value with
+    # probabilities 1/4, 1/2, 1/4, so the extreme differences -11 and -9 each have 1/16 > 2.5%
+    assert plot.bootstrap_ci([0.0, 1.0], [10.0, 11.0]) == pytest.approx((-11.0, -9.0))
+    assert plot.bootstrap_ci([10.0, 11.0], [0.0, 1.0]) == pytest.approx((9.0, 11.0))
+    # by hand, 3 vs 3, [11, 12, 13] against [1, 2, 3]: the difference is 10 + (S1 - S2) / 3, S1 and S2 the sums of
+    # 3 draws from {1, 2, 3}, whose 27 draws give sums 3..9 with counts 1, 3, 6, 7, 6, 3, 1. P(S1 - S2 <= -5) =
+    # (1 + 6) / 729 < 2.5% < P(S1 - S2 <= -4) = 28 / 729, so the interval is 10 -+ 4/3 (and 10 -+ 1 at 90%,
+    # P(S1 - S2 <= -3) = 84 / 729 > 5%)
+    assert plot.bootstrap_ci([11.0, 12.0, 13.0], [1.0, 2.0, 3.0]) == pytest.approx((10 - 4 / 3, 10 + 4 / 3))
+    assert plot.bootstrap_ci([11.0, 12.0, 13.0], [1.0, 2.0, 3.0], level=0.9) == pytest.approx((9.0, 11.0))
+    assert all(map(math.isnan, plot.bootstrap_ci([1.0], [2.0, 3.0])))  # one run: nothing to resample
+
+    root = tmp_path / "results"
+    evals = lambda v: [(10, v), (20, v)]  # noqa: E731
+    cells = {"Origin": ((1.0, 2.0, 3.0), (0.1, 0.1, 0.4)), "MA-BN": ((11.0, 12.0, 13.0), (0.2, 0.2, 0.2))}
+    for config, (returns, coverages) in cells.items():
+        for seed, (ret, cov) in enumerate(zip(returns, coverages, strict=True), 1):
+            scalars = {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]}
+            fake_run(root, "maze", "ddpg_mabn.py", "Maze-v0", config, seed, scalars)
+    plot.main([str(root), "--baseline", "Origin"])
+    summary = (root / "plots" / "summary.md").read_text()
+    row = next(li for li in summary.splitlines() if li.startswith("| MA-BN | 3 vs 3 |"))
+    _, ci_return, _, ci_cov = (c.strip() for c in row.strip("|").split("|")[2:])
+    assert ci_return == "[8.67, 11.33]"
+    # coverage: 0.2 against [0.1, 0.1, 0.4] (mean 0.2): the baseline's resampled mean is 0.4 with probability
+    # 1/27 > 2.5% and 0.1 with 8/27, so the interval is [0.2 - 0.4, 0.2 - 0.1]
+    assert ci_cov == "[-0.2, 0.1]"
+    assert row in capsys.readouterr().out
 
 
 def test_summary_train_return_averages_the_episodes_of_the_last_window(tmp_path):
@@ -791,7 +827,8 @@ def test_summary_train_return_averages_the_episodes_of_the_last_window(tmp_path)
     row = next(li for li in summary.splitlines() if li.startswith("| Hopper-v4 | LN |"))
     # episodes at 4000, 5000, 6000: mean 5000 + 100 + seed, seeds 1 and 2
     assert [c.strip() for c in row.strip("|").split("|")][5] == "5101.50 ± 0.50"
-    assert "| config | n | p, eval return | p, train return, last 2000 steps |" in summary
+    window = "train return, last 2000 steps"
+    assert f"| config | n | p, eval return | 95% CI, eval return | p, {window} | 95% CI, {window} |" in summary
     origin_1 = next(r for r in plot.load_runs(root / "hop") if (r.config, r.seed) == ("Origin", 1))
     assert plot.train_return(origin_1, 10_000) == pytest.approx(3600 + 1)  # all five episodes
 
@@ -837,7 +874,7 @@ def test_plot_compare_joins_the_roots_study_and_groups_set_the_lqr_rows(tmp_path
     summary = (tmp_path / "smooth" / "smooth" / "plots" / "summary.md").read_text()
     assert "| LQR-v0 | ETT | 2 | 0 |" in summary and "| LQR-v0 | Origin |" not in summary
     # the test against ETT, from the compared folder: seeds 1, 2 at 1, 2 against 10, 20, fully split: 2 of C(4, 2)
-    assert re.search(r"\| ETT\+smooth \| 2 vs 2 \| 0\.333 \| 0\.333 \|", summary)
+    assert re.search(r"\| ETT\+smooth \| 2 vs 2 \| 0\.333 \| \[[^]]+\] \| 0\.333 \|", summary)
     fake_run(tmp_path / "smooth", "smooth", "ddpg_mabn.py", "LQR-v0", "Origin", 1, {plot.EVAL: [(10, -1.0)]})
     with pytest.raises(SystemExit):  # Origin's seed 1 in both folders
         plot.main([*argv[:3], "--configs", "Origin"])
