@@ -132,8 +132,10 @@ class Args:
     brn_dmax: float = 5.0
     """BatchRenorm's clip of d"""
     critic_i_mix_ratio: int = 0
-    """the paper's buffer_x: Critic-I's batch gets batch_size // x extra buffer (s, a) pairs that only
-    shape its batch statistics (no gradient, not in the loss); 0 = off; needs Critic-I in T mode"""
+    """the paper's buffer_x, ratio 1:x ("augmented the mini-batch with additional state-action pairs" from the
+    buffer, x actor samples per buffer sample): Critic-I's batch_size policy rows (s, a') get batch_size // x
+    buffer rows (s, a) added, none replaced, that only shape its batch statistics (no gradient, not in the loss);
+    0 = off; needs Critic-I in T mode"""
     target_norm_stats: Literal["frozen", "soft", "copy"] = "soft"
     """running statistics of the target critics: never synced (BN-0), Polyak-averaged (BN-soft),
     or copied from the online critics (BN-critic); parameters are always Polyak-averaged"""
@@ -457,10 +459,12 @@ def estimate_soft_q_bias(
     with a_t's own bonus, as their port; REDQ's G_t holds a_{t+1}'s on): stochastic episodes on an env
     of its own, the actor in E as in acting, until SOFT_Q_BIAS_STATES states; the bonus -alpha log pi with the current
     alpha (as theirs); Q the mean over both critics (REDQ's) as Critic-I computes it (E: running statistics; T: the last
-    Critic-I batch's; the authors' callback always runs the critic in eval mode). The env's reset and the actions'
-    noise are seeded from (--seed, step): the estimate draws no training random number, and a resumed run (which
-    repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs. {} while Critic-I is T and
-    has not run yet, or after a stop signal, which also ends it at the next episode's end (the evaluation is then discarded)."""
+    Critic-I batch's; the authors' callback always runs the critic in eval mode). The env steps each action in its
+    own units, where the authors' callback steps the raw tanh sample in [-1, 1] (README). The env's reset and the
+    actions' noise are seeded from (--seed, step): the estimate draws no training random number, and a resumed run
+    (which repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs. {} while Critic-I is
+    T and has not run yet, or after a stop signal, which also ends it at the next episode's end (the evaluation is
+    then discarded)."""
     if (args.critic_modes[0] == "T" and qf.critic_i_batch is None) or (stop is not None and stop.received):
         return {}
     env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
@@ -1196,8 +1200,9 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 
 
 # The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
-# get_mc_return_with_entropy_on_reset), which the authors' SAC and CrossQ runs log (-eval_qbias 1): stochastic
-# episodes from a reset, each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
+# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
+# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
+# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
 SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
 
 
@@ -1207,9 +1212,9 @@ def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: in
     b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
     it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
     Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which made the paper's SAC and CrossQ Q-bias curves), G_t = sum_{k>=t}
-    gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more than the soft
-    target y = r + gamma (Q' - alpha log pi') holds."""
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
+    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
+    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
     if same_step:
         return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
     extra = np.zeros(len(rewards))

@@ -182,8 +182,10 @@ class Args:
     brn_dmax: float = 5.0
     """BatchRenorm's clip of d"""
     critic_i_mix_ratio: int = 0
-    """the paper's buffer_x: Critic-I's batch gets batch_size // x extra buffer states that only shape its
-    batch statistics (no gradient, not in the loss); 0 = off; needs Critic-I in T mode"""
+    """the paper's buffer_x, ratio 1:x ("augmented the mini-batch with additional state-action pairs" from the
+    buffer, x actor samples per buffer sample): Critic-I's batch_size states get batch_size // x buffer states
+    added, none replaced, that only shape its batch statistics (no gradient, not in the loss); 0 = off; needs
+    Critic-I in T mode"""
     target_norm_stats: Literal["frozen", "soft", "copy"] = "soft"
     """running statistics of the target critics: never synced (BN-0), Polyak-averaged (BN-soft),
     or copied from the online critics (BN-critic); parameters are always Polyak-averaged"""
@@ -1501,8 +1503,9 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 
 
 # The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
-# get_mc_return_with_entropy_on_reset), which the authors' SAC and CrossQ runs log (-eval_qbias 1): stochastic
-# episodes from a reset, each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
+# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
+# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
+# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
 SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
 
 
@@ -1512,9 +1515,9 @@ def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: in
     b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
     it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
     Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which made the paper's SAC and CrossQ Q-bias curves), G_t = sum_{k>=t}
-    gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more than the soft
-    target y = r + gamma (Q' - alpha log pi') holds."""
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
+    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
+    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
     if same_step:
         return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
     extra = np.zeros(len(rewards))
