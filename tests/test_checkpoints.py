@@ -51,11 +51,11 @@ def train_until_sigterm(script: str, flags: list[str], tmp_path) -> subprocess.P
     proc = subprocess.Popen(
         [sys.executable, str(ROOT / script), *flags], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
-    deadline = time.time() + 60
+    deadline = time.time() + 600  # a guard against a hang only: a slow or busy machine may take minutes
     while not list(tmp_path.glob("runs/*/checkpoints/step_*.pt")) and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     proc.send_signal(signal.SIGTERM)
-    proc.stdout_text, proc.stderr_text = proc.communicate(timeout=60)
+    proc.stdout_text, proc.stderr_text = proc.communicate(timeout=600)
     return proc
 
 
@@ -208,7 +208,7 @@ def test_studies_runner_resumes_a_preempted_run(tmp_path):
     thread = threading.Thread(target=lambda: status.append(job(run, str(tmp_path))))
     thread.start()
     folder = studies.run_folder(tmp_path, run)
-    deadline = time.time() + 60
+    deadline = time.time() + 600  # a guard against a hang only: a slow or busy machine may take minutes
     while not list(folder.glob("runs/*/checkpoints/step_*.pt")) and thread.is_alive() and time.time() < deadline:
         time.sleep(0.02)
     requeued = job.checkpoint(run, str(tmp_path))

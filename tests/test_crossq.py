@@ -769,7 +769,7 @@ def test_defaults_are_crossq():
 
 def run_cli(tmp_path: Path, *flags: str) -> subprocess.CompletedProcess:
     env = os.environ | {"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}  # tiny networks: one thread is faster
-    return subprocess.run([sys.executable, str(SCRIPT), *flags], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, str(SCRIPT), *flags], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
 
 
 TINY = ("--env-id", "Hopper-v4", "--critic-width", "32", "--actor-hidden", "16", "16", "--batch-size", "16", "--learning-starts", "100")

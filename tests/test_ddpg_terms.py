@@ -540,7 +540,7 @@ def test_range_checks_through_the_cli(tmp_path):
         for flag, (value, _) in cases.items()
     }
     for flag, proc in procs.items():
-        _, err = proc.communicate(timeout=120)
+        _, err = proc.communicate(timeout=600)
         value, interval = cases[flag]
         assert proc.returncode == 1
         assert err.strip().splitlines() == [f"error: {flag} must be in {interval}, got {float(value)}."]

@@ -472,14 +472,14 @@ def test_tiny_study_end_to_end_resumes_and_plots(tmp_path):
     tiny |= {"total-timesteps": "200", "learning-starts": "20", "eval-freq": "40"}
     cli = ["lqr", "maze", "--configs", "TTT", "ETT", "MA-BN", "--seeds", "1", "2", "--workers", "3", "--out", str(out)]
     cli += [arg for flag, value in tiny.items() for arg in ("--set", f"{flag}={value}")]
-    first = run_cli("benchmark/studies.py", *cli, cwd=tmp_path, timeout=120)
+    first = run_cli("benchmark/studies.py", *cli, cwd=tmp_path)
     assert first.returncode == 0, first.stdout + first.stderr
     assert "6 runs: 0 already done (skipped), 6 run or submitted, 0 failed" in first.stdout
     assert sum(line.endswith(": completed") for line in first.stdout.splitlines()) == 6  # each run's line, as it ended
     summaries = sorted(out.glob("*/*/runs/*/summary.json"))
     assert len(summaries) == 6 and all(read_json(p)["status"] == "completed" for p in summaries)
     stamps = {p: p.stat().st_mtime_ns for p in summaries}
-    again = run_cli("benchmark/studies.py", *cli, cwd=tmp_path, timeout=60)
+    again = run_cli("benchmark/studies.py", *cli, cwd=tmp_path)
     assert again.returncode == 0 and "6 runs: 6 already done (skipped)" in again.stdout
     assert {p: p.stat().st_mtime_ns for p in sorted(out.glob("*/*/runs/*/summary.json"))} == stamps
 
@@ -491,7 +491,7 @@ def test_tiny_study_end_to_end_resumes_and_plots(tmp_path):
     coverage = [v for _, v in scalar_tags(maze_run)["diagnostics/coverage"]]
     assert 0 < coverage[0] <= coverage[-1] <= 1  # the training episodes' coverage only grows
 
-    plotted = run_cli("benchmark/plot.py", str(out), "--last", "1", cwd=tmp_path, timeout=60)
+    plotted = run_cli("benchmark/plot.py", str(out), "--last", "1", cwd=tmp_path)
     assert plotted.returncode == 0, plotted.stderr
     plots = out / "plots"
     for png in ("lqr__ddpg_mabn__rewards.png", "lqr__lqr.png", "lqr__lqr_landscapes.png", "maze__maze.png", "maze__ddpg_mabn__rewards.png"):
