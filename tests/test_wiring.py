@@ -8,7 +8,6 @@ import json
 import math
 
 import pytest
-import tiny_runs
 import torch
 from tiny_runs import MODULES, TINY, run, run_as_main
 
@@ -142,10 +141,3 @@ def test_a_nan_evaluation_return_ends_the_run_as_diverged_with_exit_status_3(scr
     assert summary["steps"] == steps and summary["final_eval_return"] is None  # it stopped at the evaluation
     assert f"diverged at step {steps}: the evaluation return is not finite" in capsys.readouterr().err
 
-
-def test_tiny_runs_are_deterministic(monkeypatch, tmp_path, capsys):
-    # bug caught (in tiny_runs.py): a fingerprint that differs between two runs of one configuration (the clock, a
-    # process-wide state), which would let every flag test of test_flags.py pass on noise
-    for script in TINY:
-        first = run(script, monkeypatch, tmp_path / script / "1", capsys)
-        assert tiny_runs.differences(first, run(script, monkeypatch, tmp_path / script / "2", capsys)) == [], script

@@ -140,25 +140,38 @@ TINY = {
         env_id="FlagTiny-v0", total_timesteps=5, learning_starts=2, batch_size=2, buffer_size=3, actor_hidden=(4,), critic_width=4
     ),
     "drqv2_mabn.py": dict(
-        env_id="cartpole_swingup", total_timesteps=14, learning_starts=6, batch_size=2, buffer_size=8, feature_dim=3, actor_hidden=(4,), critic_hidden=(4,)
+        env_id="cartpole_swingup", total_timesteps=18, learning_starts=6, batch_size=2, buffer_size=8, feature_dim=3, actor_hidden=(4,), critic_hidden=(4,)
     ),
     "sdsac_mabn.py": dict(
-        env_id="ALE/Pong-v5", total_timesteps=7, learning_starts=3, update_frequency=2, batch_size=2, buffer_size=9, actor_hidden=(4,), critic_hidden=(4,)
+        env_id="ALE/Pong-v5", total_timesteps=9, learning_starts=3, update_frequency=2, batch_size=2, buffer_size=9, actor_hidden=(4,), critic_hidden=(4,)
     ),
 }  # fmt: skip
 COMMON = dict(eval_freq=1000, eval_episodes=1, log_freq=1, checkpoint_freq=0)
 
 
+class Differs(Exception):
+    """Raised where a run already differs from its reference (what it built, a logged value): the rest of the run is
+    not needed to tell them apart."""
+
+
 class Writer:
     """SummaryWriter's part that the run block uses, keeping the scalars (the hyperparameters text lists every flag,
-    so it is no effect of one)."""
+    so it is no effect of one). With `expected` (the reference's scalars) set, the first one that differs stops the
+    run."""
+
+    expected: list | None = None
 
     def __init__(self, log_dir: str, purge_step: int | None = None):
         self.scalars: list[tuple[str, int, float]] = []
         Writer.last = self
 
     def add_scalar(self, tag: str, value, step: int) -> None:
+        if tag == "charts/SPS":  # the clock's
+            return
         self.scalars.append((tag, int(step), float(value)))
+        n, expected = len(self.scalars), Writer.expected
+        if expected is not None and (n > len(expected) or expected[n - 1] != self.scalars[-1]):
+            raise Differs(f"scalar {n}: {self.scalars[-1]}")
 
     def add_text(self, tag: str, text: str) -> None:
         pass
@@ -199,6 +212,11 @@ def state_of(obj) -> str:
     return digest(obj.detach() if isinstance(obj, torch.Tensor) else obj.state_dict())
 
 
+def timeless(value):
+    """A run directory's name (or a string holding one) with its time stamp masked."""
+    return re.sub(r"__\d{9,}", "__<time>", value) if isinstance(value, str) else value
+
+
 def console(text: str) -> list[str]:
     """The script's own lines, with what depends on the clock (the run directory's time stamp, SPS, ETA) masked;
     Python's warnings are left out (each is shown once per process, so only the first run of a process shows it)."""
@@ -206,8 +224,7 @@ def console(text: str) -> list[str]:
     for line in text.splitlines():
         if "Warning:" in line or line.startswith("  "):
             continue
-        line = re.sub(r"__\d{9,}", "__<time>", line)
-        keep.append(re.sub(r"(SPS|ETA) \S+", r"\1 <t>", line))
+        keep.append(re.sub(r"(SPS|ETA) \S+", r"\1 <t>", timeless(line)))
     return keep
 
 
@@ -215,13 +232,14 @@ def install(monkeypatch, tmp_path, script: str, namespace: dict | None = None) -
     """Put the stand-ins into the script's globals (its module's, or `namespace`, the globals of the script run as
     __main__) for runs in tmp_path; return the record they fill."""
     target = vars(MODULES[script]) if namespace is None else namespace
-    record = {"made": [], "wandb": [], "compiled": 0}
+    record = {"made": [], "wandb": [], "compiled": 0, "videos": []}
     tmp_path.mkdir(parents=True, exist_ok=True)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setitem(target, "SummaryWriter", Writer)
     monkeypatch.setitem(target, "package_versions", lambda: {})  # config.json's versions: 20 ms, no flag's effect
     wandb = types.ModuleType("wandb")
-    wandb.init = lambda **kw: record["wandb"].append({k: v for k, v in kw.items() if k != "config"})  # config: every flag
+    # config lists every flag; the run's name ends with the clock's time stamp
+    wandb.init = lambda **kw: record["wandb"].append({k: timeless(v) for k, v in kw.items() if k != "config"})
     monkeypatch.setitem(sys.modules, "wandb", wandb)
 
     def compile(fn, **kwargs):
@@ -235,6 +253,8 @@ def install(monkeypatch, tmp_path, script: str, namespace: dict | None = None) -
         monkeypatch.setattr(FakePixelEnv, "made", record["made"])
         monkeypatch.setitem(target, "PixelEnv", FakePixelEnv)
         monkeypatch.setitem(target, "check_rendering", lambda: None)  # an EGL context per run; test_drqv2.py checks it
+        # the video's frames, not the file (ffmpeg: a tenth of a second; test_drqv2.py writes one)
+        monkeypatch.setattr(target["imageio"], "mimsave", lambda path, frames, **kw: record["videos"].append((path, len(frames))))
     elif script == "sdsac_mabn.py":
         monkeypatch.setitem(target, "make_env", fake_atari_env(record["made"]))
     else:
@@ -242,7 +262,7 @@ def install(monkeypatch, tmp_path, script: str, namespace: dict | None = None) -
 
         def make_env(env_id, seed, video_dir=None, video_every=1):
             record["made"].append((env_id, seed, video_dir is not None, video_every))
-            return real(env_id, seed, video_dir, video_every)
+            return real(env_id, seed)  # no video written (a tenth of a second; test_sac_terms.py writes one)
 
         monkeypatch.setitem(target, "make_env", make_env)
     return record
@@ -253,27 +273,39 @@ def tiny_args(script: str, **flags):
     return m.Args(**TINY[script] | COMMON | flags)
 
 
-def run(script: str, monkeypatch, tmp_path, capsys, built: dict | None = None, **flags) -> dict:
-    """One tiny run of `script` with `flags` over TINY and COMMON: its fingerprint, or {"refused": message}. `built`,
-    when given, is filled with what main built as soon as it has (the objects a checkpoint holds, by name, and the
-    Run under "run"), so that a stand-in can read them during the run."""
+def run(script: str, monkeypatch, tmp_path, capsys, built: dict | None = None, reference: dict | None = None, **flags) -> dict:
+    """One tiny run of `script` with `flags` over TINY and COMMON: its fingerprint, or {"refused": message}. "setup" is
+    the part fixed when training starts (what main built, and handed to the environments, wandb and torch.compile).
+    Where the run differs from `reference` at its setup or at a logged value it stops there, its fingerprint
+    {"differs": where} (and "setup"). `built`, when given, is
+    filled with what main built as soon as it has (the objects a checkpoint holds, by name, and the Run under "run"),
+    so that a stand-in can read them during the run."""
     m = MODULES[script]
     record = install(monkeypatch, tmp_path, script)
     real_start = m.Run.start
     saved = {} if built is None else built
+    fingerprint = {}
 
     def start(self, objects, generators, *args, **kwargs):
         saved.update(objects, run=self)
+        state = {name: state_of(obj) for name, obj in objects.items()}
+        fingerprint["setup"] = digest([state, record, torch.are_deterministic_algorithms_enabled()])
+        if reference is not None and fingerprint["setup"] != reference["setup"]:
+            raise Differs("setup")
         return real_start(self, objects, generators, *args, **kwargs)
 
     monkeypatch.setattr(m.Run, "start", start)
+    monkeypatch.setattr(Writer, "expected", None if reference is None else reference["scalars"])
     capsys.readouterr()
     try:
         summary = m.main(tiny_args(script, **flags))
     except m.ConfigError as e:
         return {"refused": str(e)}
+    except Differs as e:
+        return fingerprint | {"differs": str(e)}
     finally:
         monkeypatch.setattr(m.Run, "start", real_start)
+        monkeypatch.setattr(Writer, "expected", None)
     run_dir = tmp_path / summary["run_dir"]
     out = capsys.readouterr()
     files = {}
@@ -284,16 +316,17 @@ def run(script: str, monkeypatch, tmp_path, capsys, built: dict | None = None, *
             files[name] = sorted(content["objects"]) if "objects" in content else digest(content)
         elif name not in ("config.json", "summary.json"):  # config.json lists every flag
             files[name] = path.stat().st_size
-    return {
-        "scalars": [s for s in Writer.last.scalars if s[0] != "charts/SPS"],
+    return fingerprint | {
+        "scalars": Writer.last.scalars,
         "summary": {k: v for k, v in summary.items() if k not in ("wall_time_s", "update_sps", "run_dir")},
-        "run_dir": re.sub(r"__\d{9,}$", "__<time>", summary["run_dir"]),
+        "run_dir": timeless(summary["run_dir"]),
         "objects": {name: state_of(obj) for name, obj in saved.items() if name != "run"},
         "files": files,
         "console": console(out.out) + console(out.err),
         "made": record["made"],
         "wandb": record["wandb"],
         "compiled": record["compiled"],
+        "videos": [(timeless(path), n) for path, n in record["videos"]],
         "deterministic": torch.are_deterministic_algorithms_enabled(),
     }
 

@@ -1,0 +1,121 @@
+"""No flag silently ignored (issue 25): every field of each script's Args, set away from its value in a tiny run,
+changes what the run leaves behind (tiny_runs.py's fingerprint: its logged scalars, the state dicts of what a
+checkpoint holds, optimizer hyperparameters included, the files it writes, its console, what main handed to the
+environments, Weights and Biases and torch.compile), or is listed below with the reason it cannot here. A flag
+added to Args and never read fails this test until it does something or is listed."""
+
+from dataclasses import fields
+from typing import Literal, get_args, get_origin
+
+import pytest
+import torch
+from tiny_runs import MODULES, TINY, differences, run, tiny_args
+
+CUDA = torch.cuda.is_available()
+# every run here: Weights and Biases on (a stand-in) and Critic-I in T, so that their flags act on a tiny run
+BASE = {"track": True, "critic_modes": "TTT"}
+BRN = {"actor_norm": "brn", "critic_norm": "brn", "brn_warmup_steps": 0}  # renormalizing from the first update
+# flags that need others to act on a tiny run (set in both runs compared)
+COMPANIONS = {
+    "checkpoint_buffer": {"checkpoint_freq": 1000},  # one checkpoint, at the end
+    "cudagraphs": {"compile": True},
+    "brn_warmup_steps": BRN,
+    "brn_rmax": BRN,
+    "brn_dmax": BRN,
+    ("sac_mabn.py", "alpha"): {"autotune": False},
+    ("ddpg_mabn.py", "target_noise_clip"): {"target_policy_noise": 0.5},
+    ("sdsac_mabn.py", "alpha_lr"): {"autotune": True},
+    ("sdsac_mabn.py", "target_entropy_ratio"): {"autotune": True},
+}
+# values where the rule of alternative() would give one without an effect here, or none
+ALTERNATIVES = {
+    "brn_rmax": 1.0,  # r clipped to 1
+    "brn_dmax": 0.0,  # d clipped to 0
+    "eval_freq": 2,  # the tiny runs evaluate at the end only
+    "checkpoint_freq": 1000,  # they write none: now one, at the end
+    "log_freq": 1000,  # they log every update: now only the first or last
+    ("drqv2_mabn.py", "n_step"): 2,  # 3 agent steps of warm-up hold no longer window
+    ("sdsac_mabn.py", "n_step"): 2,
+    ("drqv2_mabn.py", "action_repeat"): 1,
+    ("sdsac_mabn.py", "q_clip_c"): 1e-9,  # the online critics are still within 0.25 of the target ones
+    ("ddpg_mabn.py", "env_id"): "FlagTiny2-v0",
+    ("sac_mabn.py", "env_id"): "FlagTiny2-v0",
+    ("crossq_mabn.py", "env_id"): "FlagTiny2-v0",
+    ("drqv2_mabn.py", "env_id"): "walker_walk",
+    ("sdsac_mabn.py", "env_id"): "ALE/Breakout-v5",
+    ("drqv2_mabn.py", "stddev_schedule"): "0.5",
+}
+# flags with no effect that this machine can show, and why
+INERT = {} if CUDA else {"cuda": "no CUDA device here: the run is on the CPU either way, as its startup line says"}
+REFUSED_HERE = {} if CUDA else {"cudagraphs": "CUDA graphs need a CUDA device (gpu_checks/ runs them)"}
+
+
+def companions(script: str, name: str) -> dict:
+    return BASE | COMPANIONS.get((script, name), COMPANIONS.get(name, {}))
+
+
+def alternative(script: str, name: str):
+    """The value a flag is set to: ALTERNATIVES' where given, else one of the field's type away from the tiny run's
+    value (--resume: test_every_flag... resumes a checkpoint of the same tiny run)."""
+    if (script, name) in ALTERNATIVES or name in ALTERNATIVES:
+        return ALTERNATIVES.get((script, name), ALTERNATIVES.get(name))
+    kind = {f.name: f.type for f in fields(MODULES[script].Args)}[name]
+    value = getattr(tiny_args(script, **companions(script, name)), name)
+    if kind is bool:
+        return not value
+    if get_origin(kind) is Literal:
+        return next(v for v in get_args(kind) if v != value)
+    if kind is int:
+        return value + 1
+    if kind is float or kind == float | None:
+        return value / 2 if value else 0.5
+    if kind is str:
+        return value + "-x"
+    if kind == str | None:
+        return "someone"
+    if get_origin(kind) is tuple and get_args(kind)[1:] == (...,):
+        return tuple(v + 1 for v in value)
+    if kind == tuple[float, float]:
+        return (value[0] + 1, value[1] - 0.5)
+    raise AssertionError(f"no alternative value for --{name} of type {kind}: give one in ALTERNATIVES")
+
+
+@pytest.mark.parametrize("script", list(TINY))
+def test_every_flag_changes_a_tiny_run_or_says_why_it_cannot(script, monkeypatch, tmp_path, capsys):
+    # bugs caught: a flag that main never hands on, such as issue 25's --adam-beta1 that never reached Adam, or the
+    # next flag added to Args and never read; a flag listed as inert here that does act
+    references, problems = {}, []
+    for name in (f.name for f in fields(MODULES[script].Args)):
+        extra = companions(script, name)
+        key = tuple(sorted(extra.items()))
+        if key not in references and name not in REFUSED_HERE:
+            references[key] = run(script, monkeypatch, tmp_path / f"reference-{len(references)}", capsys, **extra)
+            assert "refused" not in references[key], references[key]
+            if len(references) == 1:  # the fingerprint of one configuration is the same in every run
+                again = run(script, monkeypatch, tmp_path / "reference-again", capsys, **extra)
+                assert differences(references[key], again) == [], "two runs of one configuration differ"
+        if name == "resume":
+            value = first_run_dir(script, monkeypatch, tmp_path / "resumed", capsys, **extra)
+        else:
+            value = alternative(script, name)
+        changed = run(script, monkeypatch, tmp_path / name, capsys, reference=references.get(key), **extra | {name: value})
+        flag = f"--{name.replace('_', '-')} {value!r}"
+        if name in REFUSED_HERE:
+            if flag.split()[0] not in changed.get("refused", ""):
+                problems.append(f"{flag} was not refused here ({REFUSED_HERE[name]}): {changed}")
+        elif name in INERT:
+            if differences(references[key], changed):
+                problems.append(f"{flag} is listed as inert ({INERT[name]}) but changed {differences(references[key], changed)}")
+        elif "refused" in changed:
+            problems.append(f"{flag} was refused: {changed['refused']}")
+        elif not differences(references[key], changed):
+            problems.append(f"{flag} changed nothing")
+    assert not problems, f"{script}:\n" + "\n".join(problems)
+
+
+def first_run_dir(script: str, monkeypatch, tmp_path, capsys, **flags) -> str:
+    """The run directory of a tiny run that wrote a checkpoint, for --resume."""
+    run(script, monkeypatch, tmp_path, capsys, **flags | {"checkpoint_freq": 1000})
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    return str(run_dir)
+
