@@ -651,6 +651,25 @@ def check_args(args: Args) -> None:
         ("--brn-dmax", args.brn_dmax, "[0, inf)"),
     ):
         check_range(flag, value, interval)
+    # a flag that another flag of the run turns off would do nothing: refused (not under --resume, so that a run
+    # started before this check still resumes)
+    for off, names, why, fix in (
+        (
+            not args.track,
+            ("wandb_project_name", "wandb_entity"),
+            "without --track nothing is logged to Weights and Biases",
+            "give --track too",
+        ),
+        (
+            args.optimizer == "sgd",
+            ("adam_beta1",),
+            "--optimizer sgd trains the actor and critics without Adam",
+            "use it with --optimizer adam",
+        ),
+    ):
+        given = changed_flags(args, names) if off and args.resume is None else []
+        if given:
+            raise ConfigError(f"{why}, so {' and '.join(given)} would do nothing: {fix}.")
     for width in args.actor_hidden:
         if width < 1:
             raise ConfigError(f"--actor-hidden widths must be positive, got {width}.")
@@ -678,6 +697,25 @@ def check_args(args: Args) -> None:
             "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
             file=sys.stderr,
         )
+
+
+def inert_flags(args: Args) -> list[str]:
+    """The flags given that these networks leave idle, each with why: the startup line names them. They are not
+    refused, as a study that sweeps the norms gives every cell the same flags (benchmark/studies.py's actor study
+    gives --bn-momentum to its Origin+critic-none cell)."""
+    norms = {args.actor_norm, args.critic_norm}
+    idle = {}
+    if not norms & {"bn", "brn"}:
+        idle["no bn or brn layer"] = ("bn_momentum", "bn_eps")
+    if "brn" not in norms:
+        idle["no brn layer"] = ("brn_warmup_steps", "brn_rmax", "brn_dmax")
+    if norms == {"none"}:
+        idle["no norm layer"] = ("norm_position",)
+    if args.actor_norm not in ("bn", "brn"):
+        idle["no bn or brn layer in the actor"] = ("actor_modes",)
+    if args.critic_norm not in ("bn", "brn"):
+        idle["no bn or brn layer in the critics"] = ("critic_modes",)
+    return [f"{flag} ({why})" for why, names in idle.items() for flag in changed_flags(args, names)]
 
 
 def package_versions() -> dict[str, str]:
@@ -1145,6 +1183,12 @@ class StopSignals:
 
 
 # ---- pasted block: run setup and console (identical in every script) ----
+def changed_flags(args: Args, names: tuple[str, ...]) -> list[str]:
+    """Those of the fields `names` that are set away from their defaults, as the command line writes them."""
+    defaults = type(args)()
+    return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) != getattr(defaults, name)]
+
+
 def check_range(flag: str, value: float | None, interval: str) -> None:
     """Refuse a number outside `interval`, written as in mathematics: "[0, 1]", "(0, 1]", "(0, inf)", "[0, inf)".
     None (a default chosen later) passes; NaN never does."""
@@ -1295,7 +1339,7 @@ class Progress:
 # Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
 # built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
 # run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it. It calls the script's own
-# check_args and package_versions.
+# check_args, inert_flags and package_versions.
 class Run:
     """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
     console, stop signals, divergence, and when to evaluate and to write checkpoints."""
@@ -1358,7 +1402,9 @@ class Run:
         self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
         self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
         begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
-        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}")
+        inert = inert_flags(self.args)  # given, but idle with these networks (a sweep gives every cell the same flags)
+        idle = f"; these flags do nothing here: {', '.join(inert)}" if inert else ""
+        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}{idle}")
         self.stop = StopSignals()
         return self
 

@@ -972,7 +972,7 @@ def test_range_checks_refuse_before_anything_is_built(flags, sentence, tmp_path,
 def test_range_checks_accept_the_closed_bounds(flag):
     # bug caught: a closed bound made open ("[0, 1]" -> "(0, 1)" for gamma refuses gamma = 1)
     for value in ACCEPTED[flag]:
-        extra = {"critic_modes": "TTT"} if flag == "critic_i_mix_ratio" else {}
+        extra = {"critic_i_mix_ratio": {"critic_modes": "TTT"}, "target_entropy_ratio": {"autotune": True}}.get(flag, {})
         sd.check_args(tiny_args(**{"total_timesteps": 1000, "learning_starts": 10, flag: value} | extra))
 
 

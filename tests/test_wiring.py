@@ -140,4 +140,3 @@ def test_a_nan_evaluation_return_ends_the_run_as_diverged_with_exit_status_3(scr
     assert status == 3 and summary["status"] == "diverged"
     assert summary["steps"] == steps and summary["final_eval_return"] is None  # it stopped at the evaluation
     assert f"diverged at step {steps}: the evaluation return is not finite" in capsys.readouterr().err
-
