@@ -1,7 +1,7 @@
 """Tiny runs of each script's real main, in this process, and a fingerprint of what a run leaves behind: every
 logged scalar, the final state dicts of what a checkpoint holds (networks, optimizers with their hyperparameters,
 replay buffer, temperature), the files written, the console, and what main handed to the environments, Weights and
-Biases and torch.compile. A run takes some 20 ms, so a test can afford one per flag (test_flags.py).
+Biases and torch.compile. A run takes 20 to 50 ms, so a test can afford one per flag (test_flags.py).
 
 The environments are stand-ins where the real ones cost seconds or need a renderer: a 3-step Box task registered
 with gymnasium for the MLP scripts (their real make_env builds it), PixelEnv (DrQ-v2) and make_env (SD-SAC) replaced
@@ -14,7 +14,6 @@ import runpy
 import sys
 import types
 from collections import deque
-from dataclasses import fields
 
 import gymnasium as gym
 import numpy as np
@@ -119,6 +118,8 @@ class FakeAtari(gym.Env):
 
 
 def fake_atari_env(made: list):
+    """A make_env for sdsac_mabn.py that builds FakeAtari and records in `made` what it was given."""
+
     def make_env(env_id, seed, train, max_frames, video_dir=None, video_every=1):
         made.append((env_id, seed, train, max_frames, video_dir is not None, video_every))
         env = gym.wrappers.RecordEpisodeStatistics(FakeAtari(train))
@@ -352,7 +353,3 @@ def run_as_main(script: str, monkeypatch, tmp_path, patch=None, **flags) -> int:
 def differences(a: dict, b: dict) -> list[str]:
     """The parts of two fingerprints that differ."""
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-
-
-def field_names(script: str) -> list[str]:
-    return [f.name for f in fields(MODULES[script].Args)]
