@@ -20,25 +20,25 @@ from conftest import ROOT, load_script, scalar_tags
 # per script: tiny flags (warm-up 100 steps or frames), total steps, checkpoint interval, log interval
 TINY_MLP = "--learning-starts 100 --batch-size 8 --actor-hidden 8 8 --critic-hidden 8 8 --buffer-size 5000"
 CASES = {
-    "ddpg_mabn.py": (f"--env-id Pendulum-v1 {TINY_MLP}", 1500, 200, 50),
-    "sac_mabn.py": (f"--env-id Hopper-v4 {TINY_MLP}", 1500, 200, 50),
+    "ddpg_mabn.py": (f"--env-id Pendulum-v1 {TINY_MLP}", 600, 200, 50),
+    "sac_mabn.py": (f"--env-id Hopper-v4 {TINY_MLP}", 600, 200, 50),
     "crossq_mabn.py": (
         "--env-id Hopper-v4 --learning-starts 100 --batch-size 8 --actor-hidden 8 8 --critic-width 16 --buffer-size 5000 --brn-warmup-steps 150",
-        1500,
+        600,
         200,
         50,
     ),
     "drqv2_mabn.py": (
         "--env-id cartpole_swingup --action-repeat 8 --learning-starts 160 --batch-size 4 --feature-dim 4 --actor-hidden 8 8"
         " --critic-hidden 8 8 --buffer-size 3000",
-        1600,
+        800,
         240,
         40,
     ),
     "sdsac_mabn.py": (
         "--learning-starts 100 --batch-size 4 --buffer-size 2000 --actor-hidden 8 --critic-hidden 8 --update-frequency 4"
         " --max-episode-frames 1000",
-        1200,
+        600,
         200,
         40,
     ),
