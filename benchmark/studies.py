@@ -483,12 +483,36 @@ def resumable_run_dir(folder: Path) -> Path | None:
     return None
 
 
+# submitit's preemption and time-limit signal, which SLURM sends to every process of the job's step (the script too)
+PREEMPT_SIGNAL = getattr(signal, "SIG" + os.environ.get("SUBMITIT_PREEMPT_SIGNAL", "USR2"))
+
+
+def ignore_preempt_signal() -> None:
+    """In the script's process before it starts: SLURM's USR2 would kill it (the default action); submitit's
+    handler in the job's own process answers it by sending the script SIGTERM, which it handles."""
+    signal.signal(PREEMPT_SIGNAL, signal.SIG_IGN)
+
+
+def exited(proc: subprocess.Popen) -> bool:
+    """Whether the process has ended, without reaping it: a signal handler may run while Popen.wait() holds the
+    lock that Popen.wait(timeout) and poll() need."""
+    if proc.returncode is not None:
+        return True
+    try:
+        return os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+    except ChildProcessError:  # reaped meanwhile
+        return True
+
+
 class Execute:
     """One run (a submitit job): the script's CLI in the run's folder, resumed from the checkpoint of an
     earlier attempt if there is one; returns its final status. On SLURM preemption or timeout submitit calls
-    checkpoint(): the script gets SIGTERM, writes its checkpoint and exits, and the job is requeued."""
+    checkpoint(): the script gets SIGTERM, writes its checkpoint and exits, and the job is requeued. When SLURM
+    itself stops the script (scontrol requeue, a preemption by requeue, scancel, the time limit) the job returns
+    nothing: the requeued job gives the run's status, or the study reports the job's SLURM state."""
 
-    def __init__(self):
+    def __init__(self, grace_s: float = 60):
+        self.grace_s = grace_s  # how long checkpoint() waits for the script's checkpoint
         self.proc: subprocess.Popen | None = None
 
     def __call__(self, run: Run, out: str) -> str:
@@ -502,23 +526,35 @@ class Execute:
             (folder / "study_run.json").write_text(json.dumps(asdict(run) | {"argv": run.argv()}, indent=2))
         env = os.environ | RUN_ENV | {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
         argv = run.argv() + (["--resume", str(resume.relative_to(folder))] if resume else [])
+        slurm = os.environ.get("SUBMITIT_EXECUTOR") == "slurm"
+        print(f"{run.study}/{run.name}: {'resuming ' + str(resume) if resume else 'starting'} in {folder}", file=sys.stderr, flush=True)
         with open(folder / "stdout.log", "a") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, str(REPO / argv[0]), *argv[1:]], cwd=folder, stdout=log, stderr=subprocess.STDOUT, env=env
+                [sys.executable, str(REPO / argv[0]), *argv[1:]],
+                cwd=folder,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                preexec_fn=ignore_preempt_signal if slurm else None,
             )
             rc = self.proc.wait()
-        return finished_status(folder) or f"failed (exit {rc}, see {folder / 'stdout.log'})"
+        if status := finished_status(folder):
+            return status
+        if slurm and (rc == 130 or rc < 0):  # stopped by a signal from SLURM, which is ending this job
+            print(f"the script stopped (exit {rc}): SLURM is ending this job; no result from it", file=sys.stderr, flush=True)
+            raise SystemExit(rc if rc > 0 else 128 - rc)
+        return f"failed (exit {rc}, see {folder / 'stdout.log'})"
 
     def checkpoint(self, run: Run, out: str):
         import submitit
 
-        if self.proc is not None and self.proc.poll() is None:
+        if self.proc is not None and not exited(self.proc):
             self.proc.send_signal(signal.SIGTERM)  # the script finishes its step and writes a checkpoint
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                pass  # SLURM kills it; the requeued job resumes from the previous checkpoint
-        return submitit.helpers.DelayedSubmission(Execute(), run, out)
+            deadline = time.time() + self.grace_s
+            while not exited(self.proc) and time.time() < deadline:
+                time.sleep(0.1)
+            # a script still running here is killed by SLURM; the requeued job resumes from the previous checkpoint
+        return submitit.helpers.DelayedSubmission(Execute(self.grace_s), run, out)
 
 
 @dataclass
@@ -530,6 +566,9 @@ class Cluster:
     cpus: int = 1
     mem_gb: int | None = None
     timeout_min: int = 7 * 24 * 60
+    signal_delay_s: int = 90
+    """SLURM: USR2 comes this long before the time limit (submitit's default; SLURM may send it up to a minute
+    earlier): the script's checkpoint must be written in it"""
 
 
 def make_executor(out: Path, cluster: Cluster):
@@ -540,26 +579,121 @@ def make_executor(out: Path, cluster: Cluster):
     if cluster.mem_gb:
         params["mem_gb"] = cluster.mem_gb
     if cluster.slurm:
-        params |= {"slurm_array_parallelism": cluster.workers} | ({"slurm_partition": cluster.partition} if cluster.partition else {})
+        params |= {
+            "slurm_array_parallelism": cluster.workers,
+            "slurm_signal_delay_s": cluster.signal_delay_s,
+            "slurm_additional_parameters": {"requeue": True},  # requeueable also where the cluster's JobRequeue=0
+        } | ({"slurm_partition": cluster.partition} if cluster.partition else {})
     executor.update_parameters(**params)
     return executor
 
 
-# seconds between two looks at the jobs: a local job's done() polls its process, a SLURM job's stats a shared folder
+# seconds between two looks at the jobs: a local job's done() polls its process, a SLURM job's an squeue call
 LOCAL_POLL_S, SLURM_POLL_S = 0.2, 10.0
+# a SLURM job that squeue says ended (or no longer lists) may take this long to show its result on a shared folder
+RESULT_GRACE_S = 30.0
+# the states of a SLURM job that may still run the script (the others are ends: COMPLETED, FAILED, CANCELLED, TIMEOUT, ...)
+SLURM_ACTIVE = frozenset(
+    {"PENDING", "RUNNING", "COMPLETING", "CONFIGURING", "REQUEUED", "REQUEUE_HOLD", "REQUEUE_FED", "PREEMPTED"}
+    | {"SUSPENDED", "STOPPED", "SIGNALING", "STAGE_OUT", "RESIZING", "RESV_DEL_HOLD"}
+)
 
 
 def job_status(job) -> str:
     try:
         return job.result()
     except Exception as e:  # a job that crashed outside the script (e.g. killed by SLURM)
-        return f"failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+        text = str(e)
+        if "failed during processing with trace" in text:  # submitit's FailedJobError: the trace's last line says why
+            text = [line for line in text.split("-" * 22)[1].splitlines() if line.strip()][-1]
+        return f"failed ({type(e).__name__}: {text.splitlines()[0] if text else ''})"
+
+
+def squeue_states() -> dict[str, tuple[str, int, str]] | None:
+    """This user's jobs that SLURM lists: job id (an array task's <array>_<task>) -> (state, restart count,
+    reason); None when squeue does not answer (slurmctld restarting, say). squeue, not sacct: clusters without
+    an accounting database have no sacct."""
+    fields = "JobArrayID:64,State:24,RestartCnt:8,Reason:200"
+    try:
+        listing = subprocess.run(["squeue", "--me", "-h", "-r", "-t", "all", "-O", fields], capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if listing.returncode:
+        return None
+    states = {}
+    for line in listing.stdout.splitlines():
+        if len(words := line.split(None, 3)) >= 3 and words[2].isdigit():
+            states[words[0]] = (words[1], int(words[2]), words[3].strip() if len(words) > 3 else "")
+    return states
+
+
+def jobs_file(out: Path) -> Path:
+    return out / "_submitit" / "jobs.json"
+
+
+def record_jobs(out: Path, jobs: dict[str, str]) -> None:
+    """Remember each run's SLURM job (run key -> job id), so that the study command run again while they are
+    queued watches them instead of submitting the runs twice."""
+    path = jobs_file(out)
+    known = json.loads(path.read_text()) if path.exists() else {}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".tmp").write_text(json.dumps(known | jobs, indent=1))
+    path.with_suffix(".tmp").replace(path)
+
+
+def queued_jobs(out: Path, keys: list[str], states: dict[str, tuple[str, int, str]]) -> dict[str, str]:
+    """The runs among `keys` whose recorded job SLURM still runs or will run: run key -> job id."""
+    path = jobs_file(out)
+    known = json.loads(path.read_text()) if path.exists() else {}
+    return {key: known[key] for key in keys if key in known and states.get(known[key], ("",))[0] in SLURM_ACTIVE}
+
+
+class SlurmWatch:
+    """The study's SLURM jobs: says when a run's job is pending, running or requeued (squeue's restart count
+    grew), and which runs ended: with the job's result, or, when SLURM ended the job without one (scancel, a
+    time limit without requeue, a node failure), failed with the state squeue last gave."""
+
+    def __init__(self, jobs: dict[str, object]):
+        self.jobs = dict(jobs)  # run key -> submitit job, for the runs not ended
+        self.shown: dict[str, tuple[str, int]] = {}  # run key -> (state, restarts) last printed
+        self.without_result: dict[str, tuple[float, str]] = {}  # run key -> (since when, state) ended, no result yet
+
+    def poll(self) -> dict[str, str]:
+        """The runs that ended since the last poll: run key -> status."""
+        states, ended = squeue_states(), {}
+        for key, job in self.jobs.items():
+            if job.paths.result_pickle.exists():
+                ended[key] = job_status(job)
+            elif states is not None:
+                state, restarts, reason = states.get(job.job_id, ("GONE", -1, "no longer listed"))
+                if state in SLURM_ACTIVE:
+                    self.without_result.pop(key, None)
+                    self.show(key, job.job_id, state, restarts, reason)
+                    continue
+                since, state = self.without_result.setdefault(key, (time.time(), state))
+                if time.time() - since >= RESULT_GRACE_S:
+                    ended[key] = f"failed (SLURM job {job.job_id} ended {state} without a result; see {job.paths.stderr})"
+        for key in ended:
+            del self.jobs[key]
+        return ended
+
+    def show(self, key: str, job_id: str, state: str, restarts: int, reason: str) -> None:
+        before = self.shown.get(key, (None, 0))
+        if state == "COMPLETING" or (state, restarts) == before:  # COMPLETING: between running and the end or a requeue
+            return
+        self.shown[key] = (state, restarts)
+        label = state.lower() + (f" ({reason})" if state == "PENDING" and reason not in ("", "None") else "")
+        if restarts > before[1]:
+            label = f"requeued (restart {restarts}), {label}"
+        print(f"{key}: {label} (job {job_id})", flush=True)
 
 
 def submit(runs: list[Run], out: Path, cluster: Cluster, wait: bool = True) -> dict[str, str]:
-    """Run (locally, at most cluster.workers at once) or submit (SLURM) the unfinished runs; returns
-    "<study>/<run name>" -> status (SLURM without wait: the job id). Each run's status is printed as it
-    ends, so a long study shows its finished runs (and failures, with their logs) long before its end."""
+    """Run (locally, at most cluster.workers at once) or submit (SLURM, one job array) the unfinished runs;
+    returns "<study>/<run name>" -> status (SLURM without wait: the job id). Each run's status is printed as it
+    ends, so a long study shows its finished runs (and failures, with their logs) long before its end; on SLURM
+    also when its job is pending, running or requeued."""
+    out = Path(out).resolve()  # the jobs run elsewhere: every path they get is absolute
     results = {f"{run.study}/{run.name}": f"skipped ({s})" for run in runs if (s := finished_status(run_folder(out, run)))}
     pending = [run for run in runs if f"{run.study}/{run.name}" not in results]
     if not pending:
@@ -568,6 +702,8 @@ def submit(runs: list[Run], out: Path, cluster: Cluster, wait: bool = True) -> d
         import cloudpickle
 
         cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    if cluster.slurm:
+        return results | submit_slurm(pending, out, cluster, wait)
     executor = make_executor(out, cluster)
     ended = {}
 
@@ -579,23 +715,46 @@ def submit(runs: list[Run], out: Path, cluster: Cluster, wait: bool = True) -> d
                 print(f"{key}: {ended[key]}", flush=True)
         return [(run, job) for run, job in jobs if f"{run.study}/{run.name}" not in ended]
 
-    if cluster.slurm:
-        poll_s = SLURM_POLL_S
-        with executor.batch():
-            running = [(run, executor.submit(Execute(), run, str(out))) for run in pending]
-        if not wait:
-            return results | {f"{run.study}/{run.name}": f"submitted (job {job.job_id})" for run, job in running}
-    else:
-        poll_s, running = LOCAL_POLL_S, []
-        for run in pending:
-            while len(running) >= cluster.workers:
-                time.sleep(poll_s)
-                running = still_running(running)
-            running.append((run, executor.submit(Execute(), run, str(out))))
-            print(f"{run.study}/{run.name}: started", flush=True)
+    running = []
+    for run in pending:
+        while len(running) >= cluster.workers:
+            time.sleep(LOCAL_POLL_S)
+            running = still_running(running)
+        running.append((run, executor.submit(Execute(), run, str(out))))
+        print(f"{run.study}/{run.name}: started", flush=True)
     while running := still_running(running):
-        time.sleep(poll_s)
+        time.sleep(LOCAL_POLL_S)
     return results | {f"{run.study}/{run.name}": ended[f"{run.study}/{run.name}"] for run in pending}
+
+
+def submit_slurm(pending: list[Run], out: Path, cluster: Cluster, wait: bool) -> dict[str, str]:
+    """The unfinished runs as one job array (runs whose job is still queued or running are watched, not
+    submitted again); with wait, until every job has ended."""
+    import submitit
+
+    keys = {f"{run.study}/{run.name}": run for run in pending}
+    queued = queued_jobs(out, list(keys), squeue_states() or {})
+    jobs = {key: submitit.SlurmJob(folder=out / "_submitit" / "%j", job_id=job_id) for key, job_id in queued.items()}
+    for key, job_id in queued.items():
+        print(f"{key}: already submitted (job {job_id}), not submitted again", flush=True)
+    if to_submit := [run for key, run in keys.items() if key not in queued]:
+        executor, grace_s = make_executor(out, cluster), max(cluster.signal_delay_s - 10, 5)
+        with executor.batch():
+            submitted = [(f"{run.study}/{run.name}", executor.submit(Execute(grace_s), run, str(out))) for run in to_submit]
+        record_jobs(out, {key: job.job_id for key, job in submitted})
+        for key, job in submitted:
+            print(f"{key}: submitted (job {job.job_id})", flush=True)
+        jobs |= dict(submitted)
+    if not wait:
+        return {key: f"submitted (job {job.job_id})" for key, job in jobs.items()}
+    watch, ended = SlurmWatch(jobs), {}
+    while watch.jobs:
+        for key, status in watch.poll().items():
+            ended[key] = status
+            print(f"{key}: {status}", flush=True)
+        if watch.jobs:
+            time.sleep(SLURM_POLL_S)
+    return {key: ended[key] for key in keys}
 
 
 def parse_overrides(items: list[str]) -> dict[str, str]:
@@ -627,8 +786,16 @@ def main(argv: list[str] | None = None) -> dict[str, str]:
     )
     parser.add_argument("--cpus", type=int, default=1, help="CPUs per run")
     parser.add_argument("--mem-gb", type=int, help="memory per run")
-    parser.add_argument("--timeout-min", type=int, default=7 * 24 * 60, help="time limit per run, minutes")
-    parser.add_argument("--no-wait", action="store_true", help="SLURM: return after submitting")
+    parser.add_argument("--timeout-min", type=int, default=7 * 24 * 60, help="time limit per run, minutes (SLURM: per job)")
+    parser.add_argument(
+        "--signal-delay-s",
+        type=int,
+        default=90,
+        help="SLURM: USR2 comes this many seconds before the time limit; the run checkpoints and its job is requeued",
+    )
+    parser.add_argument(
+        "--no-wait", action="store_true", help="SLURM: return after submitting (the same command later watches the queued jobs)"
+    )
     args = parser.parse_args(argv)
     if args.list:
         for check in (False, True):
@@ -662,7 +829,7 @@ def main(argv: list[str] | None = None) -> dict[str, str]:
             f"{len(stale)} run folders hold runs of another command, e.g. {run_folder(args.out, run)} was made by "
             f"`{shlex.join(argv)}`, not `{shlex.join(run.argv())}`; use another --out or delete those folders."
         )
-    cluster = Cluster(args.slurm, args.workers, args.partition, args.gpus, args.cpus, args.mem_gb, args.timeout_min)
+    cluster = Cluster(args.slurm, args.workers, args.partition, args.gpus, args.cpus, args.mem_gb, args.timeout_min, args.signal_delay_s)
     results = submit(runs, args.out, cluster, wait=not args.no_wait)
     failed = [name for name, status in results.items() if status.startswith("failed")]
     skipped = sum(status.startswith("skipped") for status in results.values())

@@ -421,8 +421,8 @@ def test_runs_get_one_thread_and_the_dry_run_says_so(monkeypatch, tmp_path, caps
     seen = {}
 
     class FakePopen:
-        def __init__(self, argv, cwd, stdout, stderr, env):
-            seen.update(argv=argv, cwd=cwd, env=env)
+        def __init__(self, argv, cwd, stdout, stderr, env, preexec_fn):
+            seen.update(argv=argv, cwd=cwd, env=env, preexec_fn=preexec_fn)
 
         def wait(self):
             return 0
