@@ -682,10 +682,15 @@ class SlurmWatch:
         if state == "COMPLETING" or (state, restarts) == before:  # COMPLETING: between running and the end or a requeue
             return
         self.shown[key] = (state, restarts)
-        label = state.lower() + (f" ({reason})" if state == "PENDING" and reason not in ("", "None") else "")
-        if restarts > before[1]:
-            label = f"requeued (restart {restarts}), {label}"
-        print(f"{key}: {label} (job {job_id})", flush=True)
+        label = state.lower().replace("_", " ")
+        if restarts > before[1] and not state.startswith("REQUEUE"):
+            label = f"requeued, {label}"
+        detail = (
+            f"job {job_id}"
+            + (f", restart {restarts}" if restarts else "")
+            + (f"; {reason}" if state == "PENDING" and reason != "None" else "")
+        )
+        print(f"{key}: {label} ({detail})", flush=True)
 
 
 def submit(runs: list[Run], out: Path, cluster: Cluster, wait: bool = True) -> dict[str, str]:
