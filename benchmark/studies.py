@@ -13,11 +13,18 @@ diverged: rerunning a seeded run gives the same divergence) is skipped, so an in
 where it stopped; an interrupted run that left a checkpoint (every script writes one every
 --checkpoint-freq steps and on SIGTERM) resumes from it with --resume; any other run folder is cleared
 and the run starts again. On SLURM a preempted or timed-out job is requeued (submitit's checkpoint
-hook): the script gets SIGTERM, writes its checkpoint, and the requeued job resumes it.
+hook on USR2, which SLURM sends --signal-delay-s before the time limit): the script gets SIGTERM, writes its
+checkpoint, and the requeued job resumes it; so does a job that SLURM itself requeues (scontrol requeue, a
+preemption by requeue: its SIGTERM reaches the script). A job that SLURM ends without a result (scancel, a
+node failure, a kill) is reported failed with its SLURM state: the same command again resumes the run.
 
 Local runs and SLURM jobs go through submitit (its local executor here, SLURM there), one job per run,
 each with one torch thread (OMP_NUM_THREADS=1; MUJOCO_GL defaults to egl). Locally at most --workers
-jobs run at once; on SLURM --workers is the job array's parallelism.
+jobs run at once; on SLURM the runs are one job array and --workers its parallelism, the jobs run this
+python (the venv's) on absolute paths (--out and the repository must be on a folder the nodes share), and
+the console says when each run's job is pending, running or requeued (from squeue: no accounting database
+needed). With --no-wait the command returns once submitted; the same command later watches the queued jobs
+(<out>/_submitit/jobs.json remembers them) instead of submitting their runs twice.
 
 Budgets. The paper states no step budgets, so each study uses the reference budget of its algorithm:
 DrQ-v2 3.1M frames (DrQ-v2's medium tasks, which the eight DMC tasks are), SAC and CrossQ 1M steps,
@@ -571,10 +578,16 @@ class Cluster:
     earlier): the script's checkpoint must be written in it"""
 
 
+# SLURM: how many times a run's job may hit its time limit and be requeued (submitit's default is 3): each time
+# the run goes on from its checkpoint, so the limit only stops a run that makes no progress
+MAX_TIMEOUTS = 20
+
+
 def make_executor(out: Path, cluster: Cluster):
     import submitit
 
-    executor = submitit.AutoExecutor(folder=out / "_submitit" / "%j", cluster="slurm" if cluster.slurm else "local")
+    folder, kind = out / "_submitit" / "%j", "slurm" if cluster.slurm else "local"
+    executor = submitit.AutoExecutor(folder=folder, cluster=kind, **({"slurm_max_num_timeout": MAX_TIMEOUTS} if cluster.slurm else {}))
     params = {"timeout_min": cluster.timeout_min, "gpus_per_node": cluster.gpus, "cpus_per_task": cluster.cpus, "name": "ma-bn"}
     if cluster.mem_gb:
         params["mem_gb"] = cluster.mem_gb

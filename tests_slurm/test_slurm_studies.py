@@ -24,7 +24,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from conftest import read_json, scalar_tags  # noqa: E402
+from conftest import read_json, run_cli, scalar_tags  # noqa: E402
 
 
 def default_partition() -> str | None:
@@ -54,7 +54,7 @@ PREEMPTED, REQUEUED, KILLED, UNTOUCHED = RUN.values()
 
 def study_cli(out: Path, configs: list[str], seeds: list[str], scale: str, extra: dict[str, str], *flags: str) -> list[str]:
     cli = [sys.executable, str(ROOT / "benchmark" / "studies.py"), STUDY, "--configs", *configs, "--seeds", *seeds]
-    cli += ["--scale", scale, "--out", str(out), *flags]
+    cli += ["--scale", scale, "--out", out.name, *flags]  # run in out.parent: --out as a user types it
     return cli + [arg for flag, value in (TINY | extra).items() for arg in ("--set", f"{flag}={value}")]
 
 
@@ -180,7 +180,7 @@ def assert_completed_once(folder: Path, total: int) -> dict:
     log_freq, starts, eval_freq = config["log_freq"], config["learning_starts"], config["eval_freq"]
     first = -(-starts // log_freq) * log_freq
     assert [s for s, _ in tags["losses/qf_loss"]] == sorted({*range(first, total, log_freq), total - 1})
-    assert [s for s, _ in tags["eval/episodic_return"]] == list(range(eval_freq - 1, total, eval_freq))
+    assert [s for s, _ in tags["eval/episodic_return"]] == sorted({*range(eval_freq - 1, total, eval_freq), total - 1})
     return summary
 
 
@@ -201,8 +201,11 @@ def test_study_runs_as_array_tasks_and_leaves_what_the_local_executor_leaves(fau
     assert set(faults.jobs.values()) <= faults.seen  # each run an array task that squeue listed
     _, console = faults.first
     for key, job_id in faults.jobs.items():
-        said = lines_of(console, key)
-        assert said[0] == f"submitted (job {job_id})" and any(line.startswith(f"running (job {job_id}") for line in said), said
+        assert lines_of(console, key)[0] == f"submitted (job {job_id})"
+    # the console names the states it saw at its looks every SLURM_POLL_S (10 s): a job shorter than that may
+    # show no running line of its own, but some of the four do
+    said = [line for key in faults.jobs for line in lines_of(console, key)]
+    assert any(line.startswith("pending (job ") for line in said) and any(line.startswith("running (job ") for line in said), said
     slurm_run, local_run = faults.out / UNTOUCHED, faults.local
 
     def layout(folder: Path) -> list[str]:
@@ -243,8 +246,8 @@ def test_scontrol_requeue_of_a_running_job_resumes_it(faults):
 
 
 def test_a_hard_kill_fails_the_run_and_the_study_run_again_resumes_it(faults):
-    # bug caught: a job that SLURM ended without a result still counted as queued (queued_jobs taking CANCELLED
-    # for active): the study run again watches the dead job instead of submitting the run, and never ends
+    # bug caught: a job that SLURM ended without a result still taken for queued (queued_jobs ignoring its state):
+    # the study run again watches the dead job, and reports the run failed again instead of submitting it
     code, console = faults.first
     said = lines_of(console, KILLED)
     assert code == 1 and re.fullmatch(r"failed \(SLURM job \S+ ended FAILED without a result; see \S+\)", said[-1]), said
@@ -258,15 +261,29 @@ def test_a_hard_kill_fails_the_run_and_the_study_run_again_resumes_it(faults):
     assert_completed_once(faults.out / KILLED, TOTAL)
 
 
+def steps_per_second(tmp_path: Path) -> float:
+    """This machine's speed now for the time-limit run's updates, from a short run of the same script and flags."""
+    flags = [arg for flag, value in TINY.items() for arg in (f"--{flag}", *value.split())]
+    flags += ["--env-id", "Pendulum-v1", "--actor-norm", "none", "--critic-norm", "none", "--total-timesteps", "3000"]
+    flags += ["--learning-starts", "500", "--eval-freq", "3000"]
+    tmp_path.mkdir()
+    done = run_cli("ddpg_mabn.py", *flags, cwd=tmp_path, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    (summary,) = tmp_path.glob("runs/*/summary.json")
+    return read_json(summary)["update_sps"]
+
+
 def test_a_job_that_hits_its_time_limit_is_requeued_and_resumes(tmp_path):
     # bug caught: the time limit's USR2 killing the script (no ignore_preempt_signal): without a periodic
     # checkpoint (--checkpoint-freq past the run's end) the requeued job starts the run again from step 0
-    # --scale 0.6: 30000 steps, about 100 s here; USR2 comes 45 s before the 2-minute limit, or up to 30 s earlier
-    out, total = tmp_path / "results", 30_000
-    cli = study_cli(out, ["Origin"], ["1"], "0.6", {"checkpoint-freq": "100000"}, "--slurm", "--partition", PARTITION)
-    cli += ["--timeout-min", "2", "--signal-delay-s", "45"]
+    # USR2 comes 60 s before the 2-minute limit (here 10 to 15 s earlier still); the run is sized to about 90 s of
+    # steps at this machine's speed now (shared cores: 180 to 600 steps/s here), so that it comes while it updates
+    scale = min(max(round(steps_per_second(tmp_path / "speed") * 90 / 5000) / 10, 0.4), 2.0)  # of 50k steps
+    out = tmp_path / "results"
+    cli = study_cli(out, ["Origin"], ["1"], f"{scale:g}", {"checkpoint-freq": "100000"}, "--slurm", "--partition", PARTITION)
+    cli += ["--timeout-min", "2", "--signal-delay-s", "60"]
     try:
-        done = subprocess.run(cli, capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=420)
+        done = subprocess.run(cli, capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=600)
     finally:
         cancel_left(out)
     key = f"{STUDY}/ddpg__Pendulum-v1__Origin__1"
@@ -278,4 +295,5 @@ def test_a_job_that_hits_its_time_limit_is_requeued_and_resumes(tmp_path):
     stopped = [int(s) for s in re.findall(r"SIGTERM: wrote \S*step_(\d+)\.pt", (out / key / "stdout.log").read_text())]
     resumed = [int(s) for s in re.findall(r"resumed \S*step_(\d+)\.pt at step \d+", (out / key / "stdout.log").read_text())]
     assert stopped and resumed == stopped and stopped[0] > 1000, (stopped, resumed)
-    assert_completed_once(out / key, total)
+    (config,) = (out / key).glob("runs/*/config.json")
+    assert_completed_once(out / key, read_json(config)["args"]["total_timesteps"])
