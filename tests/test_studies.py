@@ -562,6 +562,52 @@ def test_each_run_is_reported_as_it_ends_not_at_the_end_of_the_study(monkeypatch
     ]
 
 
+def test_slurm_watch_says_pending_running_requeued_and_fails_a_job_that_slurm_ended(monkeypatch, tmp_path, capsys):
+    # bugs caught: a requeue not said (squeue's restart count ignored: a job preempted between two looks reads as
+    # running all along); a job that SLURM ended without a result (scancel, a node failure) waited on forever,
+    # as submitit's done() does where sacct does not answer; squeue's one missing answer taken for an end
+    looks = iter(
+        [
+            {"7_0": ("PENDING", 0, "Priority"), "7_1": ("PENDING", 0, "JobArrayTaskLimit")},
+            {"7_0": ("RUNNING", 0, "None"), "7_1": ("PENDING", 0, "JobArrayTaskLimit")},
+            None,  # slurmctld restarting
+            {"7_0": ("RUNNING", 1, "None"), "7_1": ("RUNNING", 0, "None")},
+            {"7_0": ("COMPLETING", 1, "None"), "7_1": ("CANCELLED", 0, "None")},
+            {"7_0": ("COMPLETED", 1, "None")},  # 7_1 no longer listed
+        ]
+    )
+    monkeypatch.setattr(studies, "squeue_states", lambda: next(looks))
+    monkeypatch.setattr(studies, "RESULT_GRACE_S", 0)
+
+    class FakeJob:
+        def __init__(self, job_id: str):
+            self.job_id = job_id
+            self.paths = type("Paths", (), {"result_pickle": tmp_path / f"{job_id}.pkl", "stderr": tmp_path / f"{job_id}.err"})
+
+        def result(self) -> str:
+            return "completed"
+
+    watch = studies.SlurmWatch({"s/a": FakeJob("7_0"), "s/b": FakeJob("7_1")})
+    ended = [watch.poll() for _ in range(4)]
+    (tmp_path / "7_0.pkl").touch()  # job 7_0's result, as its job writes it
+    ended.append(watch.poll())
+    assert ended == [
+        {},
+        {},
+        {},
+        {},
+        {"s/a": "completed", "s/b": f"failed (SLURM job 7_1 ended CANCELLED without a result; see {tmp_path / '7_1.err'})"},
+    ]
+    assert not watch.jobs
+    assert capsys.readouterr().out.splitlines() == [
+        "s/a: pending (job 7_0; Priority)",
+        "s/b: pending (job 7_1; JobArrayTaskLimit)",
+        "s/a: running (job 7_0)",
+        "s/a: requeued, running (job 7_0, restart 1)",
+        "s/b: running (job 7_1)",
+    ]
+
+
 def test_table_marks_diverged_runs_and_bolds_the_best(tmp_path):
     plot = load_script("benchmark/plot.py")
 

@@ -9,7 +9,8 @@ cluster that answers `sinfo` they are skipped, or fail where SLURM_TESTS_REQUIRE
 One study of four runs (pendulum-critic-i, Critic-I T and E x seeds 1, 2, --scale 0.08: 4000 steps, tiny
 networks) takes every fault of its own: T/1 gets USR2 while it updates, T/2 `scontrol requeue`, E/1
 SIGKILL to its step (then the study command runs again), E/2 none (it is compared with the local executor's run).
-A second study of one run hits a 2-minute --timeout-min. About 5 minutes on 2 cores.
+A study of one run is submitted with --no-wait and watched by the same command; another hits a 2-minute
+--timeout-min. About 5 minutes on 2 cores.
 """
 
 import os
@@ -259,6 +260,28 @@ def test_a_hard_kill_fails_the_run_and_the_study_run_again_resumes_it(faults):
     assert f"checkpoints/step_{faults.killed_at}.pt at step {faults.killed_at}" in log  # its newest checkpoint
     assert "SIGTERM" not in log  # killed at once: no checkpoint at the kill
     assert_completed_once(faults.out / KILLED, TOTAL)
+
+
+def test_no_wait_returns_once_submitted_and_the_same_command_watches_the_queued_job(tmp_path):
+    # bug caught: the study command run again while its jobs are queued submitting their runs again (queued_jobs
+    # not asked): two jobs write one run folder
+    out = tmp_path / "results"
+    cli = study_cli(out, ["Origin"], ["2"], SCALE, {}, "--slurm", "--partition", PARTITION)
+    try:
+        started = time.time()
+        submitted = subprocess.run([*cli, "--no-wait"], capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=120)
+        returned_s = time.time() - started
+        watched = subprocess.run(cli, capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=300)
+    finally:
+        cancel_left(out)
+    key = f"{STUDY}/ddpg__Pendulum-v1__Origin__2"
+    (job_id,) = job_ids(out).values()
+    assert submitted.returncode == 0 and lines_of(submitted.stdout, key) == [f"submitted (job {job_id})"], submitted.stdout
+    assert returned_s < 30  # the run takes longer than that in its job
+    said = lines_of(watched.stdout, key)
+    assert watched.returncode == 0 and said[0] == f"already submitted (job {job_id}), not submitted again", watched.stdout
+    assert said[-1] == "completed" and [p.name for p in (out / "_submitit").iterdir() if p.is_dir()] == [job_id]
+    assert_completed_once(out / key, TOTAL)
 
 
 def steps_per_second(tmp_path: Path) -> float:
