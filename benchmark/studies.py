@@ -640,24 +640,23 @@ def squeue_states() -> dict[str, tuple[str, int, str]] | None:
     return states
 
 
-def jobs_file(out: Path) -> Path:
-    return out / "_submitit" / "jobs.json"
+def recorded_jobs(out: Path) -> dict[str, str]:
+    """Each run's last SLURM job (run key -> job id), so that the study command run again while they are queued
+    watches them instead of submitting the runs twice."""
+    path = out / "_submitit" / "jobs.json"
+    return json.loads(path.read_text()) if path.exists() else {}
 
 
 def record_jobs(out: Path, jobs: dict[str, str]) -> None:
-    """Remember each run's SLURM job (run key -> job id), so that the study command run again while they are
-    queued watches them instead of submitting the runs twice."""
-    path = jobs_file(out)
-    known = json.loads(path.read_text()) if path.exists() else {}
+    path = out / "_submitit" / "jobs.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.with_suffix(".tmp").write_text(json.dumps(known | jobs, indent=1))
+    path.with_suffix(".tmp").write_text(json.dumps(recorded_jobs(out) | jobs, indent=1))
     path.with_suffix(".tmp").replace(path)
 
 
 def queued_jobs(out: Path, keys: list[str], states: dict[str, tuple[str, int, str]]) -> dict[str, str]:
     """The runs among `keys` whose recorded job SLURM still runs or will run: run key -> job id."""
-    path = jobs_file(out)
-    known = json.loads(path.read_text()) if path.exists() else {}
+    known = recorded_jobs(out)
     return {key: known[key] for key in keys if key in known and states.get(known[key], ("",))[0] in SLURM_ACTIVE}
 
 
@@ -678,7 +677,7 @@ class SlurmWatch:
             if job.paths.result_pickle.exists():
                 ended[key] = job_status(job)
             elif states is not None:
-                state, restarts, reason = states.get(job.job_id, ("GONE", -1, "no longer listed"))
+                state, restarts, reason = states.get(job.job_id, ("GONE", 0, ""))  # GONE: no longer listed
                 if state in SLURM_ACTIVE:
                     self.without_result.pop(key, None)
                     self.show(key, job.job_id, state, restarts, reason)

@@ -562,6 +562,16 @@ def test_each_run_is_reported_as_it_ends_not_at_the_end_of_the_study(monkeypatch
     ]
 
 
+def test_a_job_that_raised_is_reported_with_the_error_it_raised(tmp_path):
+    # bug caught: submitit's FailedJobError reported by its first line ("Job (task=0) failed during processing with
+    # trace:"), which hides why the job failed (e.g. submitit giving up on a run after too many time limits)
+    import submitit
+
+    executor = submitit.AutoExecutor(folder=tmp_path / "%j", cluster="local")
+    job = executor.submit(int, "12 steps")  # raises in the job, as submitit's own UncompletedJobError does
+    assert studies.job_status(job) == "failed (FailedJobError: ValueError: invalid literal for int() with base 10: '12 steps')"
+
+
 def test_slurm_watch_says_pending_running_requeued_and_fails_a_job_that_slurm_ended(monkeypatch, tmp_path, capsys):
     # bugs caught: a requeue not said (squeue's restart count ignored: a job preempted between two looks reads as
     # running all along); a job that SLURM ended without a result (scancel, a node failure) waited on forever,
