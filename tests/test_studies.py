@@ -422,8 +422,8 @@ def test_runs_get_one_thread_and_the_dry_run_says_so(monkeypatch, tmp_path, caps
     seen = {}
 
     class FakePopen:
-        def __init__(self, argv, cwd, stdout, stderr, env):
-            seen.update(argv=argv, cwd=cwd, env=env)
+        def __init__(self, argv, cwd, stdout, stderr, env, preexec_fn):
+            seen.update(argv=argv, cwd=cwd, env=env, preexec_fn=preexec_fn)
 
         def wait(self):
             return 0
@@ -560,6 +560,62 @@ def test_each_run_is_reported_as_it_ends_not_at_the_end_of_the_study(monkeypatch
         "<TTT ended>",
         line["TTT"],
         "3 runs: 0 already done (skipped), 2 run or submitted, 1 failed",
+    ]
+
+
+def test_a_job_that_raised_is_reported_with_the_error_it_raised(tmp_path):
+    # bug caught: submitit's FailedJobError reported by its first line ("Job (task=0) failed during processing with
+    # trace:"), which hides why the job failed (e.g. submitit giving up on a run after too many time limits)
+    import submitit
+
+    executor = submitit.AutoExecutor(folder=tmp_path / "%j", cluster="local")
+    job = executor.submit(int, "12 steps")  # raises in the job, as submitit's own UncompletedJobError does
+    assert studies.job_status(job) == "failed (FailedJobError: ValueError: invalid literal for int() with base 10: '12 steps')"
+
+
+def test_slurm_watch_says_pending_running_requeued_and_fails_a_job_that_slurm_ended(monkeypatch, tmp_path, capsys):
+    # bugs caught: a requeue not said (squeue's restart count ignored: a job preempted between two looks reads as
+    # running all along); a job that SLURM ended without a result (scancel, a node failure) waited on forever,
+    # as submitit's done() does where sacct does not answer; squeue's one missing answer taken for an end
+    looks = iter(
+        [
+            {"7_0": ("PENDING", 0, "Priority"), "7_1": ("PENDING", 0, "JobArrayTaskLimit")},
+            {"7_0": ("RUNNING", 0, "None"), "7_1": ("PENDING", 0, "JobArrayTaskLimit")},
+            None,  # slurmctld restarting
+            {"7_0": ("RUNNING", 1, "None"), "7_1": ("RUNNING", 0, "None")},
+            {"7_0": ("COMPLETING", 1, "None"), "7_1": ("CANCELLED", 0, "None")},
+            {"7_0": ("COMPLETED", 1, "None")},  # 7_1 no longer listed
+        ]
+    )
+    monkeypatch.setattr(studies, "squeue_states", lambda: next(looks))
+    monkeypatch.setattr(studies, "RESULT_GRACE_S", 0)
+
+    class FakeJob:
+        def __init__(self, job_id: str):
+            self.job_id = job_id
+            self.paths = type("Paths", (), {"result_pickle": tmp_path / f"{job_id}.pkl", "stderr": tmp_path / f"{job_id}.err"})
+
+        def result(self) -> str:
+            return "completed"
+
+    watch = studies.SlurmWatch({"s/a": FakeJob("7_0"), "s/b": FakeJob("7_1")})
+    ended = [watch.poll() for _ in range(4)]
+    (tmp_path / "7_0.pkl").touch()  # job 7_0's result, as its job writes it
+    ended.append(watch.poll())
+    assert ended == [
+        {},
+        {},
+        {},
+        {},
+        {"s/a": "completed", "s/b": f"failed (SLURM job 7_1 ended CANCELLED without a result; see {tmp_path / '7_1.err'})"},
+    ]
+    assert not watch.jobs
+    assert capsys.readouterr().out.splitlines() == [
+        "s/a: pending (job 7_0; Priority)",
+        "s/b: pending (job 7_1; JobArrayTaskLimit)",
+        "s/a: running (job 7_0)",
+        "s/a: requeued, running (job 7_0, restart 1)",
+        "s/b: running (job 7_1)",
     ]
 
 
