@@ -1,0 +1,155 @@
+"""Where MA-BN's time goes in sac_mabn.py's update, without the environment: no norm vs MA-BN (actor TT, critic ETT).
+
+    python benchmark/norm_cost.py                 # ms per update step, minimum over interleaved rounds, one thread
+    python benchmark/norm_cost.py --threads 2
+    python benchmark/norm_cost.py --profile       # the ops whose self CPU time differs most, per update step
+    python benchmark/norm_cost.py --relu          # threshold_backward on the tensors it gets in the update, timed alone
+
+The update is CleanRL's SAC at Hopper-v4's sizes (11 observations, 3 actions, batch 256, 256-wide layers, twin
+critics, a policy update every second step) on a replay buffer of random transitions. Each of --rounds rounds runs
+every configuration for 20 steps in turn, so that another job on the machine slows both alike; the table gives the
+minimum and the median over the rounds.
+"""
+
+import argparse
+import copy
+import importlib.util
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = {"none": "none", "MA-BN": "bn"}  # the actor's and the critic's norm; the modes are the defaults
+
+
+class Space:
+    def __init__(self, n: int):
+        self.shape, self.high = (n,), np.ones(n, np.float32)
+        self.low = -self.high
+
+
+class HopperSizes:
+    observation_space, action_space = Space(11), Space(3)
+
+
+def update_step(norm: str):
+    """One of sac_mabn.py's update steps (critic, then every second step two actor updates, then the target)."""
+    spec = importlib.util.spec_from_file_location("sac_mabn", ROOT / "sac_mabn.py")
+    m = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(m)
+    args = m.Args(env_id="Hopper-v4", cuda=False, actor_norm=norm, critic_norm=norm)
+    env = HopperSizes()
+    actor = m.Actor(env, args.actor_hidden, m.norm_config(args, norm), args.log_std_bounds, args.log_std_clip, args.log_prob)
+    qf = m.TwinCritic(env, args.critic_hidden, m.norm_config(args, norm))
+    qf_target = copy.deepcopy(qf).requires_grad_(False)
+    log_alpha = torch.tensor(0.0, requires_grad=True)
+    temperature = m.Temperature(log_alpha, log_alpha.detach().exp(), target_entropy=-3.0)
+    optimizers = m.Optimizers(
+        m.make_optimizer(actor.parameters(), args, args.policy_lr),
+        m.make_optimizer(qf.parameters(), args, args.q_lr),
+        torch.optim.Adam([log_alpha], lr=args.q_lr),
+    )
+    rb = m.ReplayBuffer(10_000, 11, 3, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    for _ in range(5000):
+        obs, next_obs = rng.standard_normal(11).astype(np.float32), rng.standard_normal(11).astype(np.float32)
+        rb.add(obs, rng.uniform(-1, 1, 3).astype(np.float32), 1.0, next_obs, False)
+    update_critic, update_actor = m.update_steps(m.Nets(actor, qf, qf_target), optimizers, temperature, args)
+
+    def step(i: int) -> None:
+        data = rb.sample(args.batch_size)
+        update_critic(data)
+        if i % args.policy_frequency == 0:
+            for _ in range(args.policy_frequency):
+                update_actor(data, None)
+        m.update_target(qf, qf_target, args.tau, args.target_norm_stats)
+
+    return step
+
+
+def timings(steps: dict, rounds: int) -> dict[str, list[float]]:
+    times = {name: [] for name in steps}
+    for _ in range(rounds):
+        for name, step in steps.items():
+            for i in range(4):
+                step(i)
+            start = time.perf_counter()
+            for i in range(20):
+                step(i)
+            times[name].append((time.perf_counter() - start) / 20 * 1e3)
+    return times
+
+
+def profile(steps: dict, rows: int) -> None:
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    per_step = {}
+    for name, step in steps.items():
+        with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+            for i in range(40):
+                step(i)
+        per_step[name] = {e.key: e.self_cpu_time_total / 40 / 1e3 for e in prof.key_averages()}
+    a, b = per_step["none"], per_step["MA-BN"]
+    print(f"{'op (self CPU ms per update step)':60s}    none   MA-BN    diff")
+    for key in sorted(set(a) | set(b), key=lambda k: a.get(k, 0) - b.get(k, 0))[:rows]:
+        print(f"{key[:60]:60s} {a.get(key, 0):7.3f} {b.get(key, 0):7.3f} {b.get(key, 0) - a.get(key, 0):+7.3f}")
+
+
+class Capture(TorchDispatchMode):
+    """The arguments of every threshold_backward (ReLU's backward) an update calls."""
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten.threshold_backward.default:
+            self.calls.append(args)
+        return func(*args, **(kwargs or {}))
+
+
+def relu_alone(steps: dict) -> None:
+    for name, step in steps.items():
+        capture = Capture()
+        with capture:
+            step(0)
+        us = []
+        for grad, result, threshold in capture.calls:
+            for _ in range(5):
+                torch.ops.aten.threshold_backward(grad, result, threshold)
+            start = time.perf_counter()
+            for _ in range(300):
+                torch.ops.aten.threshold_backward(grad, result, threshold)
+            us.append(f"{tuple(grad.shape)} contiguous={grad.is_contiguous() and result.is_contiguous()} "
+                      f"{(time.perf_counter() - start) / 300 * 1e6:.0f} us")  # fmt: skip
+        print(f"{name}: threshold_backward timed alone, per call: " + "; ".join(us))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=12)
+    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--relu", action="store_true")
+    parser.add_argument("--profile-rows", type=int, default=20)
+    opts = parser.parse_args()
+    torch.set_num_threads(opts.threads)
+    steps = {name: update_step(norm) for name, norm in CONFIGS.items()}
+    if opts.profile:
+        return profile(steps, opts.profile_rows)
+    if opts.relu:
+        return relu_alone(steps)
+    times = timings(steps, opts.rounds)
+    best = {name: min(t) for name, t in times.items()}
+    print(f"sac_mabn.py's update alone, Hopper-v4 sizes, {opts.threads} thread(s), {opts.rounds} rounds of 20 steps")
+    for name, t in times.items():
+        print(f"{name:6s} min {best[name]:6.2f} ms  median {statistics.median(t):6.2f} ms  none / this {best['none'] / best[name]:.3f}")
+
+
+if __name__ == "__main__":
+    main()
