@@ -319,21 +319,21 @@ def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -
     with torch.no_grad():
         # Actor-II: the current policy's next action. (The authors' mode-study code keeps a T-mode Actor-II's
         # running-statistics update only when Actor-I is E; here every T pass moves them, as DESIGN.md says.)
-        set_mode(actor, args.actor_modes[1])
+        set_mode(actor, args.actor_modes[1], "Actor-II")
         next_actions, next_log_pi = actor.sample(data.next_obs)
     if args.critic_modes[1:] == "TT":
         # Critic-II + Critic-III: CrossQ's joint pass. One forward on [(s_t, a_t); (s_{t+1}, a_{t+1})], so the
         # batch statistics span both halves; split afterwards, the target half detached (no target network).
-        set_mode(qf, "T")
+        set_mode(qf, "T", "Critic-II+III")
         q, next_q = qf(torch.cat([data.obs, data.next_obs]), torch.cat([data.actions, next_actions])).chunk(2, dim=1)
         next_q = next_q.detach()
     else:
         with torch.no_grad():
             # Critic-III: the same critics on (s_{t+1}, a_{t+1}), a pass of their own
-            set_mode(qf, args.critic_modes[2])
+            set_mode(qf, args.critic_modes[2], "Critic-III")
             next_q = qf(data.next_obs, next_actions)
         # Critic-II: both critics on the buffer's (s_t, a_t)
-        set_mode(qf, args.critic_modes[1])
+        set_mode(qf, args.critic_modes[1], "Critic-II")
         q = qf(data.obs, data.actions)
     # soft target y = r + gamma * (1 - done) * (min_k Q_k(s', a') - alpha log pi(a'|s')); CrossQ's loss is
     # 0.5 * the squared error, averaged over the batch and summed over the two critics
@@ -348,13 +348,13 @@ def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature
     actor, qf = nets
     log_alpha, alpha, target_entropy = temperature
     # Actor-I: a'_t ~ pi(s_t), reparameterized
-    set_mode(actor, args.actor_modes[0])
+    set_mode(actor, args.actor_modes[0], "Actor-I")
     pi, log_pi = actor.sample(data.obs)
     # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only
     # shape the batch statistics. Only the actor's parameters get gradients (backward(inputs=...)),
     # so autograd skips the critic's weight gradients. (The authors' code drops the running-statistics
     # update of a T-mode Critic-I pass; here a T pass always moves them, as in every script.)
-    set_mode(qf, args.critic_modes[0])
+    set_mode(qf, args.critic_modes[0], "Critic-I")
     obs, actions = data.obs, pi
     if buffer_x is not None:
         obs, actions = torch.cat([obs, buffer_x.obs]), torch.cat([pi, buffer_x.actions])
@@ -422,7 +422,7 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
         critic_warmup, actor_warmup = cudagraph_warmups(args)
         update_critic = CudaGraphModule(update_critic, warmup=critic_warmup)
         update_actor = CudaGraphModule(update_actor, warmup=actor_warmup)
-    return update_critic, update_actor
+    return show_first_update(nets, update_critic, update_actor, compiled=args.compile)
 
 
 def compile_gradients(gradients, backend: str = "inductor"):
@@ -943,14 +943,84 @@ class MLP(nn.Module):
         return h[..., n:].transpose(1, 2)
 
 
-def set_mode(net: nn.Module, letter: str) -> None:
+def set_mode(net: nn.Module, letter: str, step: str = "") -> None:
     """The paper's mode letter for one step: T = batch statistics (and update the running ones),
-    E = running statistics, nothing updated."""
+    E = running statistics, nothing updated. `step` names the pass that follows (Actor-I, ...) for PassTrace."""
     training = letter == "T"
     # train() walks every submodule: skip it when nothing changes. Under torch.compile always call it: the
     # flags are then set in the graph, not read, so the graph does not depend on the previous step's modes
     if torch.compiler.is_compiling() or net.training != training:
         net.train(training)
+    if step and not torch.compiler.is_compiling():
+        net.__dict__["step_name"] = step  # a plain attribute: no state, nothing a checkpoint saves
+
+
+class PassTrace:
+    """What the norm layers of `nets` did during the updates run inside `with trace:`: each pass in the order it ran,
+    named by the step that set its network's mode (set_mode's `step`), with the mode of each of its batch-norm layers
+    read from the layer as it runs (a forward pre-hook reads its `training` flag), and which networks' running
+    statistics moved. Without hooks (--compile: the passes run inside a graph) only the running statistics."""
+
+    def __init__(self, nets: dict[str, nn.Module | None], hooks: bool = True):
+        self.nets = {name: net for name, net in nets.items() if isinstance(net, nn.Module)}
+        self.passes: list[list] = []  # [step, network, one letter per layer call, index of its last layer]
+        self.moved: set[str] = set()
+        self.use_hooks, self.hooks = hooks, []
+
+    def __enter__(self) -> "PassTrace":
+        self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
+        for name, net in self.nets.items():
+            layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)] if self.use_hooks else []
+            self.hooks += [layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)]
+        return self
+
+    def recorder(self, name: str, net: nn.Module, index: int):
+        def record(layer: nn.Module, inputs) -> None:
+            step, last = net.__dict__.get("step_name", "?"), self.passes[-1] if self.passes else None
+            if last is None or last[:2] != [step, name] or index <= last[3]:  # a new pass starts at its first layer
+                self.passes.append([step, name, "", -1])
+            self.passes[-1][2] += "T" if layer.training else "E"
+            self.passes[-1][3] = index
+
+        return record
+
+    def __exit__(self, *exc) -> None:
+        for hook in self.hooks:
+            hook.remove()
+        self.hooks = []
+        for name, net in self.nets.items():
+            if any(not torch.equal(a, b) for a, b in zip(self.before[name], norm_buffers(net), strict=True)):
+                self.moved.add(name)
+
+    def line(self) -> str:
+        """E.g. "first update: Actor-II T (actor), ..., Critic-I E (qf); running stats moved: actor, qf"."""
+        modes = [(step, m[0] if len(set(m)) == 1 else f"mixed {m}", name) for step, name, m, _ in self.passes]
+        passes = ", ".join(f"{step} {mode} ({name})" for step, mode, name in modes) or "no batch-norm layer ran"
+        if not self.use_hooks:
+            passes = "its passes ran inside torch.compile graphs, whose modes no hook sees"
+        moved = ", ".join(name for name in self.nets if name in self.moved) or "none"
+        return f"first update: {passes}; running stats moved: {moved}"
+
+
+def show_first_update(nets: NamedTuple, update_critic, update_actor, compiled: bool = False):
+    """update_critic and update_actor, the first call of each traced by a PassTrace of the networks `nets`, whose line
+    is printed once both have run: a run shows in its own console the modes its passes ran in."""
+    trace, pending = PassTrace(nets._asdict(), hooks=not compiled), {"critic", "actor"}
+
+    def traced(which: str, update):
+        def call(*args, **kwargs):
+            if which not in pending:
+                return update(*args, **kwargs)
+            with trace:
+                result = update(*args, **kwargs)
+            pending.discard(which)
+            if not pending:
+                print(trace.line(), flush=True)
+            return result
+
+        return call
+
+    return traced("critic", update_critic), traced("actor", update_actor)
 
 
 def count_warmup(net: nn.Module) -> None:

@@ -408,7 +408,7 @@ class Optimizers(NamedTuple):
 def encode(encoder: Encoder, data: Batch) -> tuple[torch.Tensor, torch.Tensor]:
     """Random shifts, then the encoder in T mode (as DrQ-v2 trains it): s_t with gradient (the critic
     loss trains the encoder), s_{t+1} without."""
-    set_mode(encoder, "T")
+    set_mode(encoder, "T", "encoder")
     h = encoder(random_shift(data.obs))
     with torch.no_grad():
         next_h = encoder(random_shift(data.next_obs))
@@ -421,14 +421,14 @@ def critic_loss(
     """The critic update's passes (Actor-II, Critic-III, Critic-II) on the encoder's features, and its loss."""
     with torch.no_grad():
         # Actor-II: target-policy smoothing, a_{t+1} = mu(s_{t+1}) + clipped noise
-        set_mode(nets.actor, args.actor_modes[1])
+        set_mode(nets.actor, args.actor_modes[1], "Actor-II")
         next_actions = noisy_action(nets.actor(next_h), std, args.stddev_clip)
         # Critic-III: y = sum_k gamma^k r_{t+k} + gamma^n min_k Q_target_k(s_{t+n}, a_{t+n})
-        set_mode(nets.critic_target, args.critic_modes[2])
+        set_mode(nets.critic_target, args.critic_modes[2], "Critic-III")
         next_q = nets.critic_target(next_h, next_actions).min(0).values
         target = data.rewards + data.discounts * next_q
     # Critic-II: both critics regress on the buffer's (s_t, a_t); the encoder learns from this loss
-    set_mode(nets.critic, args.critic_modes[1])
+    set_mode(nets.critic, args.critic_modes[1], "Critic-II")
     q = nets.critic(h, data.actions)
     loss = (q - target).square().mean(1).sum()
     return loss, {"losses/qf_loss": loss.detach(), "losses/qf_values": q.detach().mean()}
@@ -439,18 +439,18 @@ def actor_loss(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The actor update's passes (Actor-I, Critic-I) on s_t's features (detached), and its loss."""
     # Actor-I: a'_t = mu(s_t) + clipped noise
-    set_mode(nets.actor, args.actor_modes[0])
+    set_mode(nets.actor, args.actor_modes[0], "Actor-I")
     pi = noisy_action(nets.actor(h), std, args.stddev_clip)
     # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
     # batch statistics, their features taken with the encoder in E so that no encoder statistic moves.
     # Critic parameters get no gradient from the actor's loss (update_actor turns their requires_grad off).
     obs, actions = h, pi
     if buffer_x is not None:
-        set_mode(nets.encoder, "E")
+        set_mode(nets.encoder, "E", "buffer_x encoder")
         with torch.no_grad():
             buffer_x_h = nets.encoder(random_shift(buffer_x.obs))
         obs, actions = torch.cat([h, buffer_x_h]), torch.cat([pi, buffer_x.actions])
-    set_mode(nets.critic, args.critic_modes[0])
+    set_mode(nets.critic, args.critic_modes[0], "Critic-I")
     x = nets.critic.head_input(obs, actions)
     q_pi = nets.critic.heads_q(x)[:, : len(pi)].min(0).values
     nets.critic.critic_i_batch = x.detach()
@@ -492,7 +492,7 @@ def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = 
         optimizers.actor.step()
         return metrics
 
-    return update_critic, update_actor
+    return show_first_update(nets, update_critic, update_actor, compiled=args.compile)
 
 
 def compile_graph(fn, backend: str = "inductor"):
@@ -1204,14 +1204,84 @@ class MLP(nn.Module):
         return h[..., n:].transpose(1, 2)
 
 
-def set_mode(net: nn.Module, letter: str) -> None:
+def set_mode(net: nn.Module, letter: str, step: str = "") -> None:
     """The paper's mode letter for one step: T = batch statistics (and update the running ones),
-    E = running statistics, nothing updated."""
+    E = running statistics, nothing updated. `step` names the pass that follows (Actor-I, ...) for PassTrace."""
     training = letter == "T"
     # train() walks every submodule: skip it when nothing changes. Under torch.compile always call it: the
     # flags are then set in the graph, not read, so the graph does not depend on the previous step's modes
     if torch.compiler.is_compiling() or net.training != training:
         net.train(training)
+    if step and not torch.compiler.is_compiling():
+        net.__dict__["step_name"] = step  # a plain attribute: no state, nothing a checkpoint saves
+
+
+class PassTrace:
+    """What the norm layers of `nets` did during the updates run inside `with trace:`: each pass in the order it ran,
+    named by the step that set its network's mode (set_mode's `step`), with the mode of each of its batch-norm layers
+    read from the layer as it runs (a forward pre-hook reads its `training` flag), and which networks' running
+    statistics moved. Without hooks (--compile: the passes run inside a graph) only the running statistics."""
+
+    def __init__(self, nets: dict[str, nn.Module | None], hooks: bool = True):
+        self.nets = {name: net for name, net in nets.items() if isinstance(net, nn.Module)}
+        self.passes: list[list] = []  # [step, network, one letter per layer call, index of its last layer]
+        self.moved: set[str] = set()
+        self.use_hooks, self.hooks = hooks, []
+
+    def __enter__(self) -> "PassTrace":
+        self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
+        for name, net in self.nets.items():
+            layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)] if self.use_hooks else []
+            self.hooks += [layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)]
+        return self
+
+    def recorder(self, name: str, net: nn.Module, index: int):
+        def record(layer: nn.Module, inputs) -> None:
+            step, last = net.__dict__.get("step_name", "?"), self.passes[-1] if self.passes else None
+            if last is None or last[:2] != [step, name] or index <= last[3]:  # a new pass starts at its first layer
+                self.passes.append([step, name, "", -1])
+            self.passes[-1][2] += "T" if layer.training else "E"
+            self.passes[-1][3] = index
+
+        return record
+
+    def __exit__(self, *exc) -> None:
+        for hook in self.hooks:
+            hook.remove()
+        self.hooks = []
+        for name, net in self.nets.items():
+            if any(not torch.equal(a, b) for a, b in zip(self.before[name], norm_buffers(net), strict=True)):
+                self.moved.add(name)
+
+    def line(self) -> str:
+        """E.g. "first update: Actor-II T (actor), ..., Critic-I E (qf); running stats moved: actor, qf"."""
+        modes = [(step, m[0] if len(set(m)) == 1 else f"mixed {m}", name) for step, name, m, _ in self.passes]
+        passes = ", ".join(f"{step} {mode} ({name})" for step, mode, name in modes) or "no batch-norm layer ran"
+        if not self.use_hooks:
+            passes = "its passes ran inside torch.compile graphs, whose modes no hook sees"
+        moved = ", ".join(name for name in self.nets if name in self.moved) or "none"
+        return f"first update: {passes}; running stats moved: {moved}"
+
+
+def show_first_update(nets: NamedTuple, update_critic, update_actor, compiled: bool = False):
+    """update_critic and update_actor, the first call of each traced by a PassTrace of the networks `nets`, whose line
+    is printed once both have run: a run shows in its own console the modes its passes ran in."""
+    trace, pending = PassTrace(nets._asdict(), hooks=not compiled), {"critic", "actor"}
+
+    def traced(which: str, update):
+        def call(*args, **kwargs):
+            if which not in pending:
+                return update(*args, **kwargs)
+            with trace:
+                result = update(*args, **kwargs)
+            pending.discard(which)
+            if not pending:
+                print(trace.line(), flush=True)
+            return result
+
+        return call
+
+    return traced("critic", update_critic), traced("actor", update_actor)
 
 
 def count_warmup(net: nn.Module) -> None:

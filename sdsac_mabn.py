@@ -416,23 +416,23 @@ def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -
     encoder, actor, qf, encoder_target, qf_target = nets
     with torch.no_grad():
         # Actor-II: the current policy's probabilities at s_{t+n}
-        set_mode(actor, args.actor_modes[1])
+        set_mode(actor, args.actor_modes[1], "Actor-II")
         next_probs, next_log_probs, _ = policy(actor(encoder(data.next_obs)))
         # Critic-III: soft target y = R + gamma^m (1 - terminated) sum_a pi(a|s') (Qbar_target(s', a) - alpha log pi(a|s')),
         # s' = s_{t+m}, m <= n steps (data.discounts holds gamma^m (1 - terminated))
         # The target encoder has no norm layer, so one pass over s_{t+n} and s_t is two passes' worth.
         target_features = encoder_target(torch.cat([data.next_obs, data.obs]) if args.q_clip else data.next_obs)
-        set_mode(qf_target, args.critic_modes[2])
+        set_mode(qf_target, args.critic_modes[2], "Critic-III")
         next_q = twin_reduce(qf_target(target_features[: len(data.obs)]), args.avg_q)
         next_v = (next_probs * (next_q - alpha * next_log_probs)).sum(-1)
         target = data.returns + data.discounts * next_v
         if args.q_clip:
             # Critic-III mode again, for the Q-clip anchor Qbar(s_t, a_t): the same target network. In T its
             # running statistics move a second time, but Critic-III T never reads them.
-            set_mode(qf_target, args.critic_modes[2])
+            set_mode(qf_target, args.critic_modes[2], "Critic-III (Q-clip anchor)")
             q_anchor = at_actions(qf_target(target_features[len(data.obs) :]), data.actions)
     # Critic-II: both critics regress on the buffer's (s_t, a_t)
-    set_mode(qf, args.critic_modes[1])
+    set_mode(qf, args.critic_modes[1], "Critic-II")
     q = at_actions(qf(encoder(data.obs)), data.actions)
     if args.q_clip:
         qf_loss = q_clip_loss(q, q_anchor, target, args.q_clip_c)
@@ -450,7 +450,7 @@ def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature
         obs = data.obs if buffer_x is None else torch.cat([data.obs, buffer_x.obs])
         features = encoder(obs)
     # Actor-I: pi(.|s_t) on the shared encoder's (detached) features
-    set_mode(actor, args.actor_modes[0])
+    set_mode(actor, args.actor_modes[0], "Actor-I")
     probs, log_probs, entropy = policy(actor(features[: len(data.obs)]))
     with torch.no_grad():
         # Critic-I: Q(s_t, .) for the expectation over pi. Its input is the state alone, and the states are
@@ -459,7 +459,7 @@ def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature
         # statistics (the paper's appendix finds them alike on Pong, Alien and Freeway). buffer_x rows are
         # more buffer states and only enlarge the statistics' batch. The policy gradient flows through
         # pi's probabilities, never through Q, so this pass needs no gradient at all.
-        set_mode(qf, args.critic_modes[0])
+        set_mode(qf, args.critic_modes[0], "Critic-I")
         q_pi = twin_reduce(qf(features)[:, : len(data.obs)], args.avg_q)
         qf.critic_i_batch = features  # the whole Critic-I batch, for the Q bias of a T-mode Critic-I
     actor_loss = (probs * (alpha * log_probs - q_pi)).sum(-1).mean()
@@ -518,7 +518,7 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
             temperature.alpha.copy_(temperature.log_alpha.detach().exp())
         return metrics
 
-    return update_critic, update_actor
+    return show_first_update(nets, update_critic, update_actor, compiled=args.compile)
 
 
 def compile_gradients(gradients, backend: str = "inductor"):
@@ -1238,14 +1238,84 @@ class MLP(nn.Module):
         return h[..., n:].transpose(1, 2)
 
 
-def set_mode(net: nn.Module, letter: str) -> None:
+def set_mode(net: nn.Module, letter: str, step: str = "") -> None:
     """The paper's mode letter for one step: T = batch statistics (and update the running ones),
-    E = running statistics, nothing updated."""
+    E = running statistics, nothing updated. `step` names the pass that follows (Actor-I, ...) for PassTrace."""
     training = letter == "T"
     # train() walks every submodule: skip it when nothing changes. Under torch.compile always call it: the
     # flags are then set in the graph, not read, so the graph does not depend on the previous step's modes
     if torch.compiler.is_compiling() or net.training != training:
         net.train(training)
+    if step and not torch.compiler.is_compiling():
+        net.__dict__["step_name"] = step  # a plain attribute: no state, nothing a checkpoint saves
+
+
+class PassTrace:
+    """What the norm layers of `nets` did during the updates run inside `with trace:`: each pass in the order it ran,
+    named by the step that set its network's mode (set_mode's `step`), with the mode of each of its batch-norm layers
+    read from the layer as it runs (a forward pre-hook reads its `training` flag), and which networks' running
+    statistics moved. Without hooks (--compile: the passes run inside a graph) only the running statistics."""
+
+    def __init__(self, nets: dict[str, nn.Module | None], hooks: bool = True):
+        self.nets = {name: net for name, net in nets.items() if isinstance(net, nn.Module)}
+        self.passes: list[list] = []  # [step, network, one letter per layer call, index of its last layer]
+        self.moved: set[str] = set()
+        self.use_hooks, self.hooks = hooks, []
+
+    def __enter__(self) -> "PassTrace":
+        self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
+        for name, net in self.nets.items():
+            layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)] if self.use_hooks else []
+            self.hooks += [layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)]
+        return self
+
+    def recorder(self, name: str, net: nn.Module, index: int):
+        def record(layer: nn.Module, inputs) -> None:
+            step, last = net.__dict__.get("step_name", "?"), self.passes[-1] if self.passes else None
+            if last is None or last[:2] != [step, name] or index <= last[3]:  # a new pass starts at its first layer
+                self.passes.append([step, name, "", -1])
+            self.passes[-1][2] += "T" if layer.training else "E"
+            self.passes[-1][3] = index
+
+        return record
+
+    def __exit__(self, *exc) -> None:
+        for hook in self.hooks:
+            hook.remove()
+        self.hooks = []
+        for name, net in self.nets.items():
+            if any(not torch.equal(a, b) for a, b in zip(self.before[name], norm_buffers(net), strict=True)):
+                self.moved.add(name)
+
+    def line(self) -> str:
+        """E.g. "first update: Actor-II T (actor), ..., Critic-I E (qf); running stats moved: actor, qf"."""
+        modes = [(step, m[0] if len(set(m)) == 1 else f"mixed {m}", name) for step, name, m, _ in self.passes]
+        passes = ", ".join(f"{step} {mode} ({name})" for step, mode, name in modes) or "no batch-norm layer ran"
+        if not self.use_hooks:
+            passes = "its passes ran inside torch.compile graphs, whose modes no hook sees"
+        moved = ", ".join(name for name in self.nets if name in self.moved) or "none"
+        return f"first update: {passes}; running stats moved: {moved}"
+
+
+def show_first_update(nets: NamedTuple, update_critic, update_actor, compiled: bool = False):
+    """update_critic and update_actor, the first call of each traced by a PassTrace of the networks `nets`, whose line
+    is printed once both have run: a run shows in its own console the modes its passes ran in."""
+    trace, pending = PassTrace(nets._asdict(), hooks=not compiled), {"critic", "actor"}
+
+    def traced(which: str, update):
+        def call(*args, **kwargs):
+            if which not in pending:
+                return update(*args, **kwargs)
+            with trace:
+                result = update(*args, **kwargs)
+            pending.discard(which)
+            if not pending:
+                print(trace.line(), flush=True)
+            return result
+
+        return call
+
+    return traced("critic", update_critic), traced("actor", update_actor)
 
 
 def count_warmup(net: nn.Module) -> None:
