@@ -169,6 +169,15 @@ def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: 
     return env
 
 
+def env_note(args: Args) -> str:
+    """The startup line's word on the env's version: the MuJoCo tasks are the v4 ones because the paper ran those
+    (README), though gymnasium calls v4 out of date (a warning that show_warnings_once leaves out)."""
+    spec = gym.spec(args.env_id)
+    if spec.version == 4 and str(spec.entry_point).startswith("gymnasium.envs.mujoco"):
+        return f"{args.env_id}: MuJoCo v4, the version the paper ran (gymnasium's warning that v4 is out of date is not shown)"
+    return ""
+
+
 # CrossQ clips the log std to [-20, 2] (a hard clip, as SAC's original code; not CleanRL's tanh rescaling)
 LOG_STD_MAX, LOG_STD_MIN = 2.0, -20.0
 
@@ -509,7 +518,7 @@ def estimate_soft_q_bias(
 
 def main(args: Args) -> dict:
     """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    run = Run(args)  # --resume, check_args, the run directory and TensorBoard, seeding (the pasted run block, below)
+    run = Run(args, check_args, inert_flags, package_versions, env_note)  # the run block: --resume, checks, seeding
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = make_env(args.env_id, args.seed)
@@ -1296,9 +1305,10 @@ def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
 
 
 def show_warnings_once() -> None:
-    """Each distinct warning once per run (gymnasium's v4 deprecation warning comes from every gym.make). Python's
-    "once" filter forgets what it showed whenever the filter list changes (lazy imports inside torch add filters),
-    so the messages already shown are remembered here."""
+    """Each distinct warning once per run, and none of gymnasium's "The environment Humanoid-v4 is out of date": the
+    paper ran the MuJoCo v4 tasks, on purpose, and the startup line says so (Run's `about`). Python's "once" filter
+    forgets what it showed whenever the filter list changes (lazy imports inside torch add filters), so the messages
+    already shown are remembered here."""
     show = getattr(warnings.showwarning, "__wrapped__", warnings.showwarning)  # no stacking over repeated main()s
     shown = set()
 
@@ -1310,6 +1320,7 @@ def show_warnings_once() -> None:
     once.__wrapped__ = show
     warnings.showwarning = once
     warnings.filterwarnings("once")
+    warnings.filterwarnings("ignore", r".*The environment \S+-v4 is out of date", DeprecationWarning)
 
 
 def discounted_returns(rewards: list[float], gamma: float) -> np.ndarray:
@@ -1414,19 +1425,22 @@ class Progress:
 # ---- pasted block: run (identical in every script) ----
 # Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
 # built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
-# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it. It calls the script's own
-# check_args, inert_flags and package_versions.
+# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it.
 class Run:
     """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
     console, stop signals, divergence, and when to evaluate and to write checkpoints."""
 
-    def __init__(self, args: Args):
+    def __init__(self, args: Args, check, inert, versions, about=None):
         """Take a resumed run's flags (--resume), check them, then make the run directory, config.json and the
-        TensorBoard writer and seed the RNGs: all before any environment or network exists."""
+        TensorBoard writer and seed the RNGs: all before any environment or network exists. From the script:
+        check(args) refuses bad flags (ConfigError), inert(args) names the flags given that do nothing with these
+        networks, versions() the package versions config.json records, about(args) (optional) a word on the
+        environment for the startup line."""
         show_warnings_once()
         self.args, self.ckpt = resume_args(args)
         args, self.resumed = self.args, self.ckpt is not None
-        check_args(args)
+        check(args)
+        self.inert, self.about = inert, about
         name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.dir = checkpoint_run_dir(self.ckpt) if self.ckpt else os.path.join("runs", name)
         if args.track:
@@ -1445,7 +1459,7 @@ class Run:
             )
         os.makedirs(self.dir, exist_ok=True)
         with open(os.path.join(self.dir, "config.json"), "w") as f:
-            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": versions()}, f, indent=2)
         # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
         self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
         if not self.ckpt:
@@ -1478,9 +1492,12 @@ class Run:
         self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
         self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
         begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
-        inert = inert_flags(self.args)  # given, but idle with these networks (a sweep gives every cell the same flags)
+        inert = self.inert(self.args)  # given, but idle with these networks (a sweep gives every cell the same flags)
         idle = f"; these flags do nothing here: {', '.join(inert)}" if inert else ""
-        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}{idle}")
+        note = self.about(self.args) if self.about else ""
+        about = f"; {note}" if note else ""
+        logdir = os.path.dirname(self.dir)
+        self.progress.write(f"{begun} on {self.device}{about}; follow it with: tensorboard --logdir {logdir}{idle}")
         self.stop = StopSignals()
         return self
 

@@ -225,6 +225,25 @@ def test_show_warnings_once_survives_a_filter_change(monkeypatch):
     assert shown == ["env X is out of date", "another warning"]
 
 
+@pytest.mark.parametrize("script", ["ddpg_mabn.py", "sac_mabn.py", "crossq_mabn.py"])
+def test_the_paper_s_v4_tasks_start_without_gymnasium_s_warning_and_say_why_v4(script, monkeypatch):
+    # bugs caught: show_warnings_once without its ignore filter for gymnasium's "out of date" warning (or with it
+    # inserted before the "once" filter, which then wins), env_note not naming v4 as the paper's version
+    import warnings
+
+    m = sac if script == "sac_mabn.py" else load_script(script)
+    shown = []
+    with warnings.catch_warnings():
+        warnings.resetwarnings()
+        monkeypatch.setattr(warnings, "showwarning", lambda message, *args, **kwargs: shown.append(str(message)))
+        m.show_warnings_once()
+        m.make_env("Hopper-v4", 0).close()
+        warnings.warn("The environment Hopper-v3 is gone", DeprecationWarning, stacklevel=1)  # others still show
+    assert shown == ["The environment Hopper-v3 is gone"]
+    assert m.env_note(m.Args(env_id="Humanoid-v4")).startswith("Humanoid-v4: MuJoCo v4, the version the paper ran")
+    assert m.env_note(m.Args(env_id="Humanoid-v5")) == m.env_note(m.Args(env_id="Pendulum-v1")) == ""
+
+
 @pytest.mark.parametrize(
     "script, env_id, modes",
     [
@@ -268,3 +287,12 @@ def test_track_without_wandb_is_refused_before_the_run_directory(tmp_path, monke
     with pytest.raises(sac.ConfigError, match="--track needs Weights and Biases"):
         sac.main(sac.Args(env_id="Pendulum-v1", track=True))
     assert not (tmp_path / "runs").exists()
+
+
+def test_the_startup_line_carries_the_script_s_word_on_the_env(monkeypatch, tmp_path, capsys):
+    # bug caught: Run.start leaving `about` out of the startup line
+    import tiny_runs
+
+    monkeypatch.setattr(tiny_runs.MODULES["sac_mabn.py"], "env_note", lambda args: f"{args.env_id}: a word on it")
+    console = tiny_runs.run("sac_mabn.py", monkeypatch, tmp_path, capsys)["console"]
+    assert console[0].startswith("run runs/FlagTiny-v0__sac_mabn__1__<time> on cpu; FlagTiny-v0: a word on it; follow it with")
