@@ -332,37 +332,6 @@ def noisy_action(mu: torch.Tensor, std: float, clip: float | None) -> torch.Tens
     return x - x.detach() + x.detach().clamp(-1.0 + 1e-6, 1.0 - 1e-6)
 
 
-def schedule(spec: str, step: int) -> float:
-    """DrQ-v2's schedule strings: a constant, linear(init,final,duration), or
-    step_linear(init,final1,duration1,final2,duration2), evaluated at agent step `step`. A ValueError for anything
-    else, for a negative std or a duration that is not positive."""
-    spec = spec.replace(" ", "")
-    try:
-        value = float(spec)
-    except ValueError:
-        pass
-    else:
-        if not value >= 0:
-            raise ValueError(spec)
-        return value
-    if match := re.fullmatch(r"linear\((.+),(.+),(.+)\)", spec):
-        init, final, duration = (float(g) for g in match.groups())
-        if not (init >= 0 and final >= 0 and duration > 0):
-            raise ValueError(spec)
-        mix = min(max(step / duration, 0.0), 1.0)
-        return (1.0 - mix) * init + mix * final
-    if match := re.fullmatch(r"step_linear\((.+),(.+),(.+),(.+),(.+)\)", spec):
-        init, final1, duration1, final2, duration2 = (float(g) for g in match.groups())
-        if not (init >= 0 and final1 >= 0 and final2 >= 0 and duration1 > 0 and duration2 > 0):
-            raise ValueError(spec)
-        if step <= duration1:
-            mix = min(max(step / duration1, 0.0), 1.0)
-            return (1.0 - mix) * init + mix * final1
-        mix = min(max((step - duration1) / duration2, 0.0), 1.0)
-        return (1.0 - mix) * final1 + mix * final2
-    raise ValueError(spec)
-
-
 def norm_config(args: Args, kind: NormKind) -> "NormConfig":
     return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
 
@@ -502,6 +471,37 @@ def compile_graph(fn, backend: str = "inductor"):
     options = {"fallback_random": True} if backend == "inductor" else None
     compiled = torch.compile(fn, fullgraph=True, backend=backend, options=options)
     return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)(compiled)
+
+
+def schedule(spec: str, step: int) -> float:
+    """DrQ-v2's schedule strings: a constant, linear(init,final,duration), or
+    step_linear(init,final1,duration1,final2,duration2), evaluated at agent step `step`. A ValueError for anything
+    else, for a negative std or a duration that is not positive."""
+    spec = spec.replace(" ", "")
+    try:
+        value = float(spec)
+    except ValueError:
+        pass
+    else:
+        if not value >= 0:
+            raise ValueError(spec)
+        return value
+    if match := re.fullmatch(r"linear\((.+),(.+),(.+)\)", spec):
+        init, final, duration = (float(g) for g in match.groups())
+        if not (init >= 0 and final >= 0 and duration > 0):
+            raise ValueError(spec)
+        mix = min(max(step / duration, 0.0), 1.0)
+        return (1.0 - mix) * init + mix * final
+    if match := re.fullmatch(r"step_linear\((.+),(.+),(.+),(.+),(.+)\)", spec):
+        init, final1, duration1, final2, duration2 = (float(g) for g in match.groups())
+        if not (init >= 0 and final1 >= 0 and final2 >= 0 and duration1 > 0 and duration2 > 0):
+            raise ValueError(spec)
+        if step <= duration1:
+            mix = min(max(step / duration1, 0.0), 1.0)
+            return (1.0 - mix) * init + mix * final1
+        mix = min(max((step - duration1) / duration2, 0.0), 1.0)
+        return (1.0 - mix) * final1 + mix * final2
+    raise ValueError(spec)
 
 
 def obs_tensor(obs: np.ndarray, device: torch.device) -> torch.Tensor:

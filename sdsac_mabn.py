@@ -577,9 +577,9 @@ def estimate_soft_q_bias(
     (REDQ's, whatever --avg-q) as Critic-I computes it (E: running statistics; T: the last Critic-I batch's). The
     env's reset and the action draws are seeded from (--seed, step): the estimate draws no training random number,
     and a resumed run (which repeats a cut evaluation) gets the same numbers without a checkpoint holding its RNGs.
-    {} while Critic-I is T and has not run yet; a stop signal ends it at the next episode's end (the evaluation is
-    then discarded)."""
-    if args.critic_modes[0] == "T" and qf.critic_i_batch is None:
+    {} while Critic-I is T and has not run yet, or after a stop signal, which also ends it at the next episode's end
+    (the evaluation is then discarded)."""
+    if (args.critic_modes[0] == "T" and qf.critic_i_batch is None) or (stop is not None and stop.received):
         return {}
     env_seed, noise_seed = (int(s) for s in np.random.SeedSequence([args.seed, step]).generate_state(2))
     generator = torch.Generator(device).manual_seed(noise_seed)
@@ -649,28 +649,21 @@ def main(args: Args) -> dict:
     rb.start(obs[-1])
     metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
     run.counters.setdefault("next_log", args.learning_starts)  # the step from which the next update is logged
-    uniform_entropy = math.log(n_actions)
 
     def evaluation() -> dict[str, float]:
         result = evaluate(encoder, actor, eval_env, args.eval_episodes, device, run.stop)
-        if run.stop.received:  # the evaluation is discarded (a resumed run repeats it): no Q-bias estimate
-            return result
         alpha = temperature.alpha.item()
         return result | estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha, run.summary["steps"], args, device, run.stop)
 
     with run.start(saved, env_generators(env, eval_env)):
-        run.progress.write(
-            f"replay buffer: {args.buffer_size} slots x {rb.nbytes / args.buffer_size:.0f} bytes per stored transition = "
-            f"{rb.nbytes / 2**20:.0f} MiB on {rb.storage} (each frame stored once as uint8; obs and next_obs stacks would take "
-            f"{2 * math.prod(obs_shape)} bytes)"
-        )
+        run.progress.write(rb.describe())
         if run.evaluation_due():  # a resumed run first repeats an evaluation that a stop signal cut short
             run.log_evaluation(evaluation())
         for global_step in run.steps():
             # ALGO LOGIC: acting (acting never updates running statistics)
             if global_step < args.learning_starts:
                 # the entropy recorded for the entropy penalty is that of the policy that acted: uniform here
-                action, entropy = env.action_space.sample(), uniform_entropy
+                action, entropy = env.action_space.sample(), math.log(n_actions)
             else:
                 set_mode(actor, "E")
                 with torch.no_grad():
@@ -779,6 +772,14 @@ class ReplayBuffer:
     @property
     def nbytes(self) -> int:
         return sum(getattr(self, k).nbytes for k in self.TENSORS) + self.trans_slot_host.nbytes
+
+    def describe(self) -> str:
+        """The console's line on the buffer: its size, where it lives, and what frame stacks would take."""
+        per_slot, stacks = self.nbytes / self.size, 2 * FRAME_STACK * self.frames[0].numel()
+        return (
+            f"replay buffer: {self.size} slots x {per_slot:.0f} bytes per stored transition = {self.nbytes / 2**20:.0f} MiB"
+            f" on {self.storage} (each frame stored once as uint8; obs and next_obs stacks would take {stacks} bytes)"
+        )
 
     def __len__(self) -> int:
         return self.hi - self.lo
