@@ -1061,6 +1061,59 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # ---- end of pasted block ----
 
 
+# ---- pasted block: Q bias (identical in every script) ----
+# The Q-bias estimates (DESIGN.md section 6): the authors' normalized bias for DDPG and DrQ-v2, REDQ's for a soft
+# critic; each script's evaluate (DDPG, DrQ-v2) or estimate_soft_q_bias runs the episodes and calls one of these.
+def discounted_returns(rewards: list[float], gamma: float) -> np.ndarray:
+    """The discounted Monte-Carlo return of every step of one episode, summed up to the episode's end."""
+    returns, g = np.zeros(len(rewards)), 0.0
+    for t in reversed(range(len(rewards))):
+        g = rewards[t] + gamma * g
+        returns[t] = g
+    return returns
+
+
+def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """The normalized Q bias of the authors' cal_est_bias, (Q(s,a) - G) / (|mean G| + 1e-3), over every state of the
+    evaluation episodes (their rule: no state is left out, returns end with the episode): its mean and std."""
+    bias = (q - returns) / (abs(returns.mean()) + 1e-3)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
+# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
+# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
+# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
+# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
+SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
+
+
+def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
+    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
+    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+    Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
+    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
+    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
+    if same_step:
+        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
+    extra = np.zeros(len(rewards))
+    for t in reversed(range(len(rewards) - n)):
+        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
+    return discounted_returns(rewards, gamma) + extra
+
+
+def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
+    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
+    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
+# ---- end of pasted block: Q bias ----
+
+
 # ---- pasted block: checkpoints (identical in every script) ----
 # A checkpoint is one torch.save file, <run dir>/checkpoints/step_<N>.pt, holding everything the run's
 # future depends on: the state dicts of networks, optimizers and replay buffer, plain tensors (log-alpha),
@@ -1321,53 +1374,6 @@ def show_warnings_once() -> None:
     warnings.showwarning = once
     warnings.filterwarnings("once")
     warnings.filterwarnings("ignore", r".*The environment \S+-v4 is out of date", DeprecationWarning)
-
-
-def discounted_returns(rewards: list[float], gamma: float) -> np.ndarray:
-    """The discounted Monte-Carlo return of every step of one episode, summed up to the episode's end."""
-    returns, g = np.zeros(len(rewards)), 0.0
-    for t in reversed(range(len(rewards))):
-        g = rewards[t] + gamma * g
-        returns[t] = g
-    return returns
-
-
-def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
-    """The normalized Q bias of the authors' cal_est_bias, (Q(s,a) - G) / (|mean G| + 1e-3), over every state of the
-    evaluation episodes (their rule: no state is left out, returns end with the episode): its mean and std."""
-    bias = (q - returns) / (abs(returns.mean()) + 1e-3)
-    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
-
-
-# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
-# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
-# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
-# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
-SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
-
-
-def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
-    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
-    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
-    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
-    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
-    Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
-    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
-    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
-    if same_step:
-        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
-    extra = np.zeros(len(rewards))
-    for t in reversed(range(len(rewards) - n)):
-        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
-    return discounted_returns(rewards, gamma) + extra
-
-
-def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
-    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
-    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
-    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
-    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
 
 
 class Progress:

@@ -1,37 +1,28 @@
-"""The blocks every script pastes (norm layers and networks, checkpoints, run setup) are byte-identical."""
+"""The blocks every script pastes (norm layers and networks, the Q bias, checkpoints, run setup, the run) are
+byte-identical; tools/paste_blocks.py copies them from one script into the others."""
 
-import re
+import sys
 
 import pytest
 from conftest import ROOT, SCRIPTS
 
-BLOCKS = {
-    "norm layers": (r"^# ---- pasted block: norm layers.*?^# ---- end of pasted block ----$", "class BatchRenorm", "def set_mode"),
-    "checkpoints": (
-        r"^# ---- pasted block: checkpoints .*?^# ---- end of pasted block: checkpoints ----$",
-        "def save_checkpoint",
-        "class StopSignals",
-    ),
-    "run setup": (
-        r"^# ---- pasted block: run setup .*?^# ---- end of pasted block: run setup and console ----$",
-        "def setup_torch",
-        "class Progress",
-    ),
-    "run": (r"^# ---- pasted block: run \(.*?^# ---- end of pasted block: run ----$", "class Run", "def steps"),
+sys.path.insert(0, str(ROOT / "tools"))
+from paste_blocks import BLOCKS, block  # noqa: E402
+
+LANDMARKS = {
+    "norm layers": ("class BatchRenorm", "def set_mode", "class PassTrace"),
+    "Q bias": ("def q_bias", "def soft_q_bias"),
+    "checkpoints": ("def save_checkpoint", "class StopSignals"),
+    "run setup": ("def setup_torch", "class Progress"),
+    "run": ("class Run", "def steps"),
 }
-# the scripts that carry each block where not all five do yet (issue 19: the run block is ported script by script)
-CARRIERS = {"run": ["sac_mabn.py", "crossq_mabn.py", "ddpg_mabn.py", "drqv2_mabn.py", "sdsac_mabn.py"]}
 
 
 @pytest.mark.parametrize("name", BLOCKS)
 def test_pasted_blocks_are_identical(name):
-    pattern, *landmarks = BLOCKS[name]
-    blocks = {}
-    for script in CARRIERS.get(name, SCRIPTS):
-        found = re.findall(pattern, (ROOT / script).read_text(), re.M | re.S)
-        assert len(found) == 1, f"{script} must hold the {name} block exactly once"
-        blocks[script] = found[0]
+    # bug caught: a block edited in one script only (sdsac_mabn.py's soft_q_bias normalizer max(|G|, 10) -> max(|G|, 1))
+    blocks = {script: block((ROOT / script).read_text(), name) for script in SCRIPTS}
     differ = [s for s, b in blocks.items() if b != blocks["sac_mabn.py"]]
-    assert not differ, f"the {name} block differs from sac_mabn.py's in {differ}: fix it in every script"
-    for landmark in landmarks:
+    assert not differ, f"the {name} block differs from sac_mabn.py's in {differ}: fix it once, then tools/paste_blocks.py"
+    for landmark in LANDMARKS[name]:
         assert landmark in blocks["sac_mabn.py"]
