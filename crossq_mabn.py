@@ -299,7 +299,7 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
 
 
 def norm_config(args: Args, kind: NormKind) -> "NormConfig":
-    # BatchRenorm's warm-up counts updates, which update_steps' update_critic and update_actor count (count_warmup)
+    # BatchRenorm's warm-up counts updates, which main's loop counts (warmup_counted)
     return NormConfig(
         kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax, "updates"
     )
@@ -388,9 +388,18 @@ def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature
     return metrics | {"losses/alpha_loss": alpha_loss.detach()}
 
 
+def warmup_counted(nets: Nets, args: Args) -> tuple[tuple[nn.Module, ...], tuple[nn.Module, ...]]:
+    """The networks whose BatchRenorm warm-up one critic update, and one actor update, advance by a step. CrossQ's code
+    counts a step in the T passes whose running statistics it keeps (the docstring at the top): Critic-II/III's for the
+    critic, Actor-I's for the actor, and Actor-II's only for an actor whose Actor-I runs in E (the authors' _train
+    keeps a T Actor-II's update only then)."""
+    critic = ((nets.qf,) if "T" in args.critic_modes[1:] else ()) + ((nets.actor,) if args.actor_modes == "ET" else ())
+    return critic, (nets.actor,) if args.actor_modes[0] == "T" else ()
+
+
 def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, args: Args, backend: str = "inductor"):
     """The two update steps main calls, update_critic(data) and update_actor(data, buffer_x): each zeroes the
-    gradients, computes them, steps its optimizers and counts BatchRenorm's warm-up. The one place where --compile and
+    gradients, computes them and steps its optimizers. The one place where --compile and
     --cudagraphs act: under --compile each step's gradients function is one torch.compile graph, and the optimizers
     step eagerly around it (dynamo cannot trace them without a graph break); under --cudagraphs each whole step is a
     CUDA graph, recorded on the call cudagraph_warmups names and replayed after that. backend: torch.compile's (the
@@ -403,13 +412,6 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
         optimizers.qf.zero_grad(set_to_none=True)
         metrics = critic_grads(data, nets, temperature.alpha, args)
         optimizers.qf.step()
-        # BatchRenorm's warm-up counts the T passes whose running statistics CrossQ's code keeps (see the docstring at
-        # the top): the critic's Critic-II/III here, and Actor-II for an actor whose Actor-I runs in E (the authors'
-        # _train keeps a T Actor-II's update only then)
-        if "T" in args.critic_modes[1:]:
-            count_warmup(nets.qf)
-        if args.actor_modes == "ET":
-            count_warmup(nets.actor)
         return metrics
 
     def update_actor(data: Batch, buffer_x: Batch | None) -> dict[str, torch.Tensor]:
@@ -418,8 +420,6 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
             optimizers.alpha.zero_grad(set_to_none=True)
         metrics = actor_grads(data, buffer_x, nets, temperature, args)
         optimizers.actor.step()
-        if args.actor_modes[0] == "T":  # the actor's warm-up counts its own updates (see update_critic)
-            count_warmup(nets.actor)
         if optimizers.alpha is not None:
             optimizers.alpha.step()
             temperature.alpha.copy_(temperature.log_alpha.detach().exp())
@@ -542,6 +542,7 @@ def main(args: Args) -> dict:
     )
     rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
     update_critic, update_actor = update_steps(nets, optimizers, temperature, args)  # eager, --compile or --cudagraphs
+    critic_counts, actor_counts = warmup_counted(nets, args)  # whose BatchRenorm warm-up each update advances
 
     saved = {"actor": actor, "qf": qf, "q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}  # what a checkpoint holds
     saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha} | ({"alpha_optimizer": optimizers.alpha} if args.autotune else {})
@@ -585,10 +586,12 @@ def main(args: Args) -> dict:
             if global_step >= args.learning_starts:
                 data = rb.sample(args.batch_size)
                 metrics |= update_critic(data)
+                count_warmup(*critic_counts)  # BatchRenorm's warm-up counts updates, as CrossQ's code (warmup_counted)
                 run.summary["updates"] += 1
                 if run.summary["updates"] % args.policy_delay == 0:
                     buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
                     metrics |= update_actor(data, buffer_x)
+                    count_warmup(*actor_counts)
                 if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
                     run.log_metrics(global_step, metrics | {"losses/alpha": temperature.alpha})
 
@@ -1032,9 +1035,9 @@ def show_first_update(nets: NamedTuple, update_critic, update_actor, compiled: b
     return traced("critic", update_critic), traced("actor", update_actor)
 
 
-def count_warmup(net: nn.Module) -> None:
-    """One step of the warm-up of every BatchRenorm layer of `net` that counts updates, not forwards."""
-    for layer in net.modules():
+def count_warmup(*nets: nn.Module) -> None:
+    """One step of the warm-up of every BatchRenorm layer of `nets` that counts updates, not forwards."""
+    for layer in (layer for net in nets for layer in net.modules()):
         if isinstance(layer, BatchRenorm) and not layer.counts_forwards:
             layer.count_step()
 

@@ -1029,9 +1029,9 @@ def show_first_update(nets: NamedTuple, update_critic, update_actor, compiled: b
     return traced("critic", update_critic), traced("actor", update_actor)
 
 
-def count_warmup(net: nn.Module) -> None:
-    """One step of the warm-up of every BatchRenorm layer of `net` that counts updates, not forwards."""
-    for layer in net.modules():
+def count_warmup(*nets: nn.Module) -> None:
+    """One step of the warm-up of every BatchRenorm layer of `nets` that counts updates, not forwards."""
+    for layer in (layer for net in nets for layer in net.modules()):
         if isinstance(layer, BatchRenorm) and not layer.counts_forwards:
             layer.count_step()
 

@@ -83,12 +83,27 @@ def build(norm: str = "bn", **overrides):
 
 def update_steps(m, **given) -> tuple:
     """crossq_mabn.py's update_critic(data) and update_actor(data, buffer_x), built as its main builds them from
-    build()'s networks, temperature and optimizers; `given` replaces some of them (actor=..., q_optimizer=...)."""
+    build()'s networks, temperature and optimizers, each followed by main's count of BatchRenorm's warm-up; `given`
+    replaces some of them (actor=..., q_optimizer=...)."""
     parts = {"actor": m.actor, "qf": m.qf, "log_alpha": m.log_alpha, "alpha": m.alpha, "target_entropy": -float(ACT_DIM)}
     parts |= {"actor_optimizer": m.actor_opt, "q_optimizer": m.q_opt, "alpha_optimizer": m.alpha_opt} | given
     temperature = cq.Temperature(parts["log_alpha"], parts["alpha"], parts["target_entropy"])
     optimizers = cq.Optimizers(parts["actor_optimizer"], parts["q_optimizer"], parts["alpha_optimizer"])
-    return cq.update_steps(cq.Nets(parts["actor"], parts["qf"]), optimizers, temperature, m.args)
+    nets = cq.Nets(parts["actor"], parts["qf"])
+    update_critic, update_actor = cq.update_steps(nets, optimizers, temperature, m.args)
+    critic_counts, actor_counts = cq.warmup_counted(nets, m.args)  # and the warm-up counted after each, as main does
+
+    def critic_step(data):
+        metrics = update_critic(data)
+        cq.count_warmup(*critic_counts)
+        return metrics
+
+    def actor_step(data, buffer_x):
+        metrics = update_actor(data, buffer_x)
+        cq.count_warmup(*actor_counts)
+        return metrics
+
+    return critic_step, actor_step
 
 
 def norm_layers(net: torch.nn.Module) -> list[torch.nn.Module]:
@@ -793,7 +808,9 @@ def test_cli_smoke_hopper(tmp_path):
     assert SECTION_6_TAGS <= set(events.Tags()["scalars"])
     assert len(events.Scalars("losses/qf_loss")) >= 4  # the log interval was reached several times
     # the console: the start line (where the run is, how to follow it) and the evaluation line
-    assert f"run runs/{run_dir.name} on cpu; follow it with: tensorboard --logdir runs" in result.stdout
+    note = "Hopper-v4: MuJoCo v4, the version the paper ran (gymnasium's warning that v4 is out of date is not shown)"
+    assert f"run runs/{run_dir.name} on cpu; {note}; follow it with: tensorboard --logdir runs" in result.stdout
+    assert "out of date" not in result.stderr  # gymnasium's own warning, left out
     assert "step 300/300  eval return" in result.stdout
 
 
