@@ -549,7 +549,6 @@ def main(args: Args) -> dict:
     saved |= {"buffer": rb}
     run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
     obs, _ = env.reset(seed=None if run.resumed else args.seed)  # a resumed env's RNG goes on as saved; its episode restarts
-    metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
 
     def evaluation() -> dict[str, float]:
         result = evaluate(actor, eval_env, args.eval_episodes, device, run.stop)
@@ -585,15 +584,14 @@ def main(args: Args) -> dict:
             # ALGO LOGIC: training (from step learning_starts on); the actor every --policy-delay critic updates
             if global_step >= args.learning_starts:
                 data = rb.sample(args.batch_size)
-                metrics |= update_critic(data)
+                run.metrics |= update_critic(data)
                 count_warmup(*critic_counts)  # BatchRenorm's warm-up counts updates, as CrossQ's code (warmup_counted)
-                run.summary["updates"] += 1
-                if run.summary["updates"] % args.policy_delay == 0:
+                if run.count_update() % args.policy_delay == 0:
                     buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                    metrics |= update_actor(data, buffer_x)
+                    run.metrics |= update_actor(data, buffer_x)
                     count_warmup(*actor_counts)
                 if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
-                    run.log_metrics(global_step, metrics | {"losses/alpha": temperature.alpha})
+                    run.log_metrics(global_step, {"losses/alpha": temperature.alpha})
 
             if run.evaluation_due():  # every --eval-freq steps, and after the last
                 run.log_evaluation(evaluation())
@@ -1476,7 +1474,7 @@ class Run:
         self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
         self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
         self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-        self.metrics: dict = {}  # the latest value of each logged loss, which checkpoints save
+        self.metrics: dict = {}  # the latest value of each loss and diagnostic: main updates it, checkpoints save it
         self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
         self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
 
@@ -1551,10 +1549,16 @@ class Run:
         self.writer.add_scalar("charts/episodic_length", length, step)
         self.progress.last_return = float(episodic_return)
 
-    def log_metrics(self, step: int, metrics: dict) -> None:
-        """Write the losses and diagnostics (device tensors: this is the loop's only host sync) and charts/SPS at
-        `step`. A value that is not finite ends the run as diverged after this step."""
-        values = {k: float(v) for k, v in metrics.items()}
+    def count_update(self) -> int:
+        """One more update (summary.json's count, and update SPS); the count so far."""
+        self.summary["updates"] += 1
+        return self.summary["updates"]
+
+    def log_metrics(self, step: int, extra: dict | None = None) -> None:
+        """Write the latest losses and diagnostics, self.metrics (which main updates and checkpoints save), and `extra`
+        (device tensors: this is the loop's only host sync) and charts/SPS at `step`. A value that is not finite ends
+        the run as diverged after this step."""
+        values = {k: float(v) for k, v in (self.metrics | (extra or {})).items()}
         for k, v in values.items():
             self.writer.add_scalar(k, v, step)
         self.writer.add_scalar("charts/SPS", int(self.summary["steps"] / (time.time() - self.start_time)), step)

@@ -575,7 +575,6 @@ def main(args: Args) -> dict:
     run.resume(saved, env_generators(env, eval_env, rb))  # under --resume: all of it as the checkpoint saved it
     obs = env.reset()  # a resumed env's RNG goes on as saved; its episode restarts
     rb.add_first(env.frame)
-    metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
     episode_return, episode_frames = 0.0, 0
     agent_steps, seed_steps = args.total_timesteps // args.action_repeat, args.learning_starts // args.action_repeat
 
@@ -615,12 +614,12 @@ def main(args: Args) -> dict:
                 data = rb.sample(args.batch_size, device)
                 buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
                 h, critic_metrics = update_critic(data, std)  # h: s_t's features (detached), which the actor step reuses
-                metrics |= critic_metrics | update_actor(h, data, buffer_x, std)
+                run.metrics |= critic_metrics | update_actor(h, data, buffer_x, std)
                 update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
-                run.summary["updates"] += 1
+                run.count_update()
                 if frames >= run.counters["next_log"] or step + args.update_every_steps >= agent_steps:
                     run.counters["next_log"] = frames + args.log_freq
-                    run.log_metrics(frames, metrics | {"charts/stddev": std})
+                    run.log_metrics(frames, {"charts/stddev": std})
 
             if run.evaluation_due():  # every --eval-freq frames, and after the last
                 run.log_evaluation(evaluation())
@@ -1725,7 +1724,7 @@ class Run:
         self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
         self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
         self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-        self.metrics: dict = {}  # the latest value of each logged loss, which checkpoints save
+        self.metrics: dict = {}  # the latest value of each loss and diagnostic: main updates it, checkpoints save it
         self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
         self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
 
@@ -1800,10 +1799,16 @@ class Run:
         self.writer.add_scalar("charts/episodic_length", length, step)
         self.progress.last_return = float(episodic_return)
 
-    def log_metrics(self, step: int, metrics: dict) -> None:
-        """Write the losses and diagnostics (device tensors: this is the loop's only host sync) and charts/SPS at
-        `step`. A value that is not finite ends the run as diverged after this step."""
-        values = {k: float(v) for k, v in metrics.items()}
+    def count_update(self) -> int:
+        """One more update (summary.json's count, and update SPS); the count so far."""
+        self.summary["updates"] += 1
+        return self.summary["updates"]
+
+    def log_metrics(self, step: int, extra: dict | None = None) -> None:
+        """Write the latest losses and diagnostics, self.metrics (which main updates and checkpoints save), and `extra`
+        (device tensors: this is the loop's only host sync) and charts/SPS at `step`. A value that is not finite ends
+        the run as diverged after this step."""
+        values = {k: float(v) for k, v in (self.metrics | (extra or {})).items()}
         for k, v in values.items():
             self.writer.add_scalar(k, v, step)
         self.writer.add_scalar("charts/SPS", int(self.summary["steps"] / (time.time() - self.start_time)), step)
