@@ -604,10 +604,6 @@ def main(args: Args) -> dict:
     return run.summary
 
 
-class ConfigError(ValueError):
-    """A bad command-line value; its message is one sentence for the user."""
-
-
 def check_args(args: Args) -> None:
     """Refuse bad input before anything is built."""
     if args.actor_modes not in ActorModes.__args__:
@@ -746,7 +742,7 @@ def package_versions() -> dict[str, str]:
 # the batch without a copy. A plain network is an ensemble of one.
 @dataclass(frozen=True)
 class NormConfig:
-    kind: NormKind = "bn"
+    kind: Literal["none", "bn", "brn", "ln"] = "bn"
     position: Literal["after-linear", "before-linear"] = "after-linear"
     momentum: float | None = None  # None: 0.1 for bn, CrossQ's 0.01 for brn
     eps: float | None = None  # None: 1e-5 for bn, CrossQ's 1e-3 for brn
@@ -1115,213 +1111,18 @@ def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 # ---- end of pasted block: Q bias ----
 
 
-# ---- pasted block: checkpoints (identical in every script) ----
-# A checkpoint is one torch.save file, <run dir>/checkpoints/step_<N>.pt, holding everything the run's
-# future depends on: the state dicts of networks, optimizers and replay buffer, plain tensors (log-alpha),
-# every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
-# file broken on disk still leaves the one before it.
-CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
-RESUMABLE_FLAGS = (
-    "total_timesteps",
-    "cuda",
-    "compile",
-    "cudagraphs",  # the same math as eager: floats round differently, as on another device
-    "track",
-    "wandb_project_name",
-    "wandb_entity",
-    "capture_video",
-    "save_model",
-    "eval_freq",
-    "eval_episodes",
-    "log_freq",
-    "checkpoint_freq",
-    "checkpoint_buffer",
-    "resume",
-)  # the flags a resumed run may change: none of them changes what the run learns
+# ---- pasted block: run (identical in every script) ----
+# Everything a training run does besides learning: the flags' checks and the console, checkpoints, and the Run. main
+# calls, in this order: Run(args, check_args, inert_flags, package_versions, env_note) before anything is built;
+# run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
+# run.log_episode, run.metrics |= ..., run.count_update, run.log_metrics, run.evaluation_due and run.log_evaluation
+# in it. The block is one unit: what it needs of the script comes in as Run's parameters, and `args` is the
+# script's Args dataclass.
+class ConfigError(ValueError):
+    """A bad command-line value; its message is one sentence for the user."""
 
 
-def checkpoint_files(directory: str) -> list[str]:
-    """The checkpoints in `directory`, oldest first."""
-    if not os.path.isdir(directory):
-        return []
-    names = [n for n in os.listdir(directory) if n.startswith("step_") and n.endswith(".pt")]
-    return [os.path.join(directory, n) for n in sorted(names, key=lambda n: int(n[5:-3]))]
-
-
-def read_checkpoint(path: str) -> dict:
-    """Load a checkpoint file (or a run directory's newest one), refusing a missing, corrupt or newer one."""
-    if os.path.isdir(path):
-        found = checkpoint_files(os.path.join(path, "checkpoints"))
-        if not found:
-            raise ConfigError(f"--resume {path}: the run directory holds no checkpoints/step_*.pt (was it run with --checkpoint-freq 0?).")
-        path = found[-1]
-    if not os.path.isfile(path):
-        raise ConfigError(f"--resume {path}: no such checkpoint file or run directory.")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)  # pickled RNG states: load only files you trust
-    except Exception as e:
-        older = [p for p in checkpoint_files(os.path.dirname(path)) if p != path]
-        hint = f"; resume from the previous one with --resume {older[-1]}" if older else ""
-        raise ConfigError(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}){hint}.") from None
-    if not isinstance(ckpt, dict) or "format" not in ckpt:
-        raise ConfigError(f"{path} is not a checkpoint written by these scripts.")
-    if ckpt["format"] != CHECKPOINT_FORMAT:
-        relation = "newer" if ckpt["format"] > CHECKPOINT_FORMAT else "older"
-        raise ConfigError(
-            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume it with the script version that wrote it."
-        )
-    if ckpt["script"] != os.path.basename(__file__):
-        raise ConfigError(f"checkpoint {path} was written by {ckpt['script']}, not {os.path.basename(__file__)}.")
-    ckpt["path"] = path
-    return ckpt
-
-
-def resume_args(args: Args) -> tuple[Args, dict | None]:
-    """With --resume: the checkpoint and its run's config, updated with the flags given here that differ from
-    their defaults; refused if one of them would change the run (anything outside RESUMABLE_FLAGS)."""
-    if args.resume is None:
-        return args, None
-    ckpt = read_checkpoint(args.resume)
-    saved, given, defaults = ckpt["config"], asdict(args), asdict(type(args)())
-    changed = {k: v for k, v in given.items() if v != defaults[k] and v != saved.get(k)}
-    refused = sorted(f"--{k.replace('_', '-')}" for k in changed if k not in RESUMABLE_FLAGS)
-    if refused:
-        raise ConfigError(
-            f"cannot resume {ckpt['path']} with {', '.join(refused)} changed: that would change the run (on resume only "
-            f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_FLAGS)} may differ)."
-        )
-    merged = {k: saved.get(k, v) for k, v in given.items()} | changed | {"resume": ckpt["path"]}
-    if "buffer" not in ckpt["objects"]:
-        # the replay buffer was not saved: collect --learning-starts steps again before updating
-        merged["learning_starts"] = ckpt["step"] + saved["learning_starts"]
-        print(
-            f"warning: {ckpt['path']} holds no replay buffer (--no-checkpoint-buffer); the resumed run refills it "
-            f"and updates again from step {merged['learning_starts']}.",
-            file=sys.stderr,
-        )
-    return type(args)(**merged), ckpt
-
-
-def checkpoint_run_dir(ckpt: dict) -> str:
-    """The run directory a checkpoint belongs to (<run dir>/checkpoints/step_<N>.pt)."""
-    return os.path.dirname(os.path.dirname(os.path.abspath(ckpt["path"])))
-
-
-def rng_state(generators: dict) -> dict:
-    return {
-        "python": random.getstate(),
-        "numpy": np.random.get_state(),
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
-        "generators": {
-            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state for name, g in generators.items()
-        },
-    }
-
-
-def set_rng_state(state: dict, generators: dict) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    for name, g in generators.items():
-        if isinstance(g, np.random.RandomState):  # dm_control's tasks draw from the legacy generator
-            g.set_state(state["generators"][name])
-        else:
-            g.bit_generator.state = state["generators"][name]
-
-
-def filled_part(t: torch.Tensor | np.ndarray, n: int) -> torch.Tensor:
-    """The first n rows of a replay buffer's array, to save: on the host without a copy (torch.save of a slice
-    would write the whole storage), from a GPU as one copy to the host."""
-    if isinstance(t, np.ndarray):
-        return torch.from_numpy(t[:n])
-    return t[:n].cpu() if t.is_cuda else torch.from_numpy(t.numpy()[:n])
-
-
-def save_checkpoint(run_dir: str, step: int, args: Args, saved: dict, generators: dict, loop: dict) -> str:
-    """Write <run dir>/checkpoints/step_<step>.pt atomically: a temporary file in the same directory,
-    fsync, rename. Only then is the oldest of three removed, so a kill at any point loses nothing.
-
-    saved: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
-    generators: name -> numpy Generators or RandomStates besides the global RNGs (the envs', the buffer's);
-    loop: counters, clocks and last metrics, returned as they were by restore_checkpoint."""
-    directory = os.path.join(run_dir, "checkpoints")
-    os.makedirs(directory, exist_ok=True)
-    state = {
-        "format": CHECKPOINT_FORMAT,
-        "script": os.path.basename(__file__),
-        "config": asdict(args),
-        "step": step,
-        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in saved.items()},
-        "rng": rng_state(generators),
-        "loop": loop,
-    }
-    path = os.path.join(directory, f"step_{step}.pt")
-    tmp = os.path.join(directory, f".step_{step}.pt.tmp")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fd = os.open(directory, os.O_RDONLY)
-    os.fsync(fd)  # the rename itself reaches the disk
-    os.close(fd)
-    for old in checkpoint_files(directory)[:-2]:
-        os.remove(old)
-    return path
-
-
-def restore_checkpoint(ckpt: dict, saved: dict, generators: dict) -> dict:
-    """Load a checkpoint into the freshly built objects of `saved` and the RNGs; return its loop state."""
-    for name, obj in saved.items():
-        if name not in ckpt["objects"]:
-            continue  # the buffer of a --no-checkpoint-buffer run
-        if isinstance(obj, torch.Tensor):
-            with torch.no_grad():
-                obj.copy_(ckpt["objects"][name])
-        else:
-            obj.load_state_dict(ckpt["objects"][name])
-    set_rng_state(ckpt["rng"], generators)
-    return ckpt["loop"]
-
-
-def clock_state(start_time: float, update_start: float | None, eval_time: float) -> dict:
-    """The time bookkeeping of summary.json as durations, so that a resumed run adds to them."""
-    now = time.time()
-    return {"wall_time_s": now - start_time, "update_time_s": now - update_start - eval_time if update_start else None}
-
-
-def restore_clock(clock: dict) -> tuple[float, float | None, float]:
-    """(start_time, update_start, eval_time) that continue the durations of clock_state."""
-    now = time.time()
-    return now - clock["wall_time_s"], None if clock["update_time_s"] is None else now - clock["update_time_s"], 0.0
-
-
-class StopSignals:
-    """SIGTERM (SLURM preemption) and SIGINT (Ctrl-C) only set `received`: the training loop finishes its
-    step, writes a checkpoint and stops with status interrupted (exit 130). A second SIGINT stops at once."""
-
-    def __init__(self):
-        self.received: str | None = None
-        self.previous = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT)}
-
-    def _handle(self, signum, frame):
-        if self.received is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.received = signal.Signals(signum).name
-
-    def restore(self) -> None:
-        for s, handler in self.previous.items():
-            signal.signal(s, handler)
-
-
-# ---- end of pasted block: checkpoints ----
-
-
-# ---- pasted block: run setup and console (identical in every script) ----
-def changed_flags(args: Args, names: tuple[str, ...]) -> list[str]:
+def changed_flags(args: "Args", names: tuple[str, ...]) -> list[str]:
     """Those of the fields `names` that are set away from their defaults, as the command line writes them."""
     defaults = type(args)()
     return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) != getattr(defaults, name)]
@@ -1426,18 +1227,212 @@ class Progress:
         print(pad + text, end=end, file=self.stream, flush=True)
 
 
-# ---- end of pasted block: run setup and console ----
+# Checkpoints. A checkpoint is one torch.save file, <run dir>/checkpoints/step_<N>.pt, holding everything the run's
+# future depends on: the state dicts of networks, optimizers and replay buffer, plain tensors (log-alpha),
+# every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
+# file broken on disk still leaves the one before it.
+CHECKPOINT_FORMAT = 3  # bumped whenever the layout or meaning of a checkpoint changes; other formats are refused
+RESUMABLE_FLAGS = (
+    "total_timesteps",
+    "cuda",
+    "compile",
+    "cudagraphs",  # the same math as eager: floats round differently, as on another device
+    "track",
+    "wandb_project_name",
+    "wandb_entity",
+    "capture_video",
+    "save_model",
+    "eval_freq",
+    "eval_episodes",
+    "log_freq",
+    "checkpoint_freq",
+    "checkpoint_buffer",
+    "resume",
+)  # the flags a resumed run may change: none of them changes what the run learns
 
 
-# ---- pasted block: run (identical in every script) ----
-# Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
-# built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
-# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it.
+def checkpoint_files(directory: str) -> list[str]:
+    """The checkpoints in `directory`, oldest first."""
+    if not os.path.isdir(directory):
+        return []
+    names = [n for n in os.listdir(directory) if n.startswith("step_") and n.endswith(".pt")]
+    return [os.path.join(directory, n) for n in sorted(names, key=lambda n: int(n[5:-3]))]
+
+
+def read_checkpoint(path: str) -> dict:
+    """Load a checkpoint file (or a run directory's newest one), refusing a missing, corrupt or newer one."""
+    if os.path.isdir(path):
+        found = checkpoint_files(os.path.join(path, "checkpoints"))
+        if not found:
+            raise ConfigError(f"--resume {path}: the run directory holds no checkpoints/step_*.pt (was it run with --checkpoint-freq 0?).")
+        path = found[-1]
+    if not os.path.isfile(path):
+        raise ConfigError(f"--resume {path}: no such checkpoint file or run directory.")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)  # pickled RNG states: load only files you trust
+    except Exception as e:
+        older = [p for p in checkpoint_files(os.path.dirname(path)) if p != path]
+        hint = f"; resume from the previous one with --resume {older[-1]}" if older else ""
+        raise ConfigError(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}){hint}.") from None
+    if not isinstance(ckpt, dict) or "format" not in ckpt:
+        raise ConfigError(f"{path} is not a checkpoint written by these scripts.")
+    if ckpt["format"] != CHECKPOINT_FORMAT:
+        relation = "newer" if ckpt["format"] > CHECKPOINT_FORMAT else "older"
+        raise ConfigError(
+            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume it with the script version that wrote it."
+        )
+    if ckpt["script"] != os.path.basename(__file__):
+        raise ConfigError(f"checkpoint {path} was written by {ckpt['script']}, not {os.path.basename(__file__)}.")
+    ckpt["path"] = path
+    return ckpt
+
+
+def resume_args(args: "Args") -> "tuple[Args, dict | None]":
+    """With --resume: the checkpoint and its run's config, updated with the flags given here that differ from
+    their defaults; refused if one of them would change the run (anything outside RESUMABLE_FLAGS)."""
+    if args.resume is None:
+        return args, None
+    ckpt = read_checkpoint(args.resume)
+    saved, given, defaults = ckpt["config"], asdict(args), asdict(type(args)())
+    changed = {k: v for k, v in given.items() if v != defaults[k] and v != saved.get(k)}
+    refused = sorted(f"--{k.replace('_', '-')}" for k in changed if k not in RESUMABLE_FLAGS)
+    if refused:
+        raise ConfigError(
+            f"cannot resume {ckpt['path']} with {', '.join(refused)} changed: that would change the run (on resume only "
+            f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_FLAGS)} may differ)."
+        )
+    merged = {k: saved.get(k, v) for k, v in given.items()} | changed | {"resume": ckpt["path"]}
+    if "buffer" not in ckpt["objects"]:
+        # the replay buffer was not saved: collect --learning-starts steps again before updating
+        merged["learning_starts"] = ckpt["step"] + saved["learning_starts"]
+        print(
+            f"warning: {ckpt['path']} holds no replay buffer (--no-checkpoint-buffer); the resumed run refills it "
+            f"and updates again from step {merged['learning_starts']}.",
+            file=sys.stderr,
+        )
+    return type(args)(**merged), ckpt
+
+
+def checkpoint_run_dir(ckpt: dict) -> str:
+    """The run directory a checkpoint belongs to (<run dir>/checkpoints/step_<N>.pt)."""
+    return os.path.dirname(os.path.dirname(os.path.abspath(ckpt["path"])))
+
+
+def rng_state(generators: dict) -> dict:
+    return {
+        "python": random.getstate(),
+        "numpy": np.random.get_state(),
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
+        "generators": {
+            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state for name, g in generators.items()
+        },
+    }
+
+
+def set_rng_state(state: dict, generators: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    for name, g in generators.items():
+        if isinstance(g, np.random.RandomState):  # dm_control's tasks draw from the legacy generator
+            g.set_state(state["generators"][name])
+        else:
+            g.bit_generator.state = state["generators"][name]
+
+
+def filled_part(t: torch.Tensor | np.ndarray, n: int) -> torch.Tensor:
+    """The first n rows of a replay buffer's array, to save: on the host without a copy (torch.save of a slice
+    would write the whole storage), from a GPU as one copy to the host."""
+    if isinstance(t, np.ndarray):
+        return torch.from_numpy(t[:n])
+    return t[:n].cpu() if t.is_cuda else torch.from_numpy(t.numpy()[:n])
+
+
+def save_checkpoint(run_dir: str, step: int, args: "Args", saved: dict, generators: dict, loop: dict) -> str:
+    """Write <run dir>/checkpoints/step_<step>.pt atomically: a temporary file in the same directory,
+    fsync, rename. Only then is the oldest of three removed, so a kill at any point loses nothing.
+
+    saved: name -> a module, optimizer or buffer (saved by state_dict()) or a tensor (saved as is);
+    generators: name -> numpy Generators or RandomStates besides the global RNGs (the envs', the buffer's);
+    loop: counters, clocks and last metrics, returned as they were by restore_checkpoint."""
+    directory = os.path.join(run_dir, "checkpoints")
+    os.makedirs(directory, exist_ok=True)
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "script": os.path.basename(__file__),
+        "config": asdict(args),
+        "step": step,
+        "objects": {k: v.detach().clone() if isinstance(v, torch.Tensor) else v.state_dict() for k, v in saved.items()},
+        "rng": rng_state(generators),
+        "loop": loop,
+    }
+    path = os.path.join(directory, f"step_{step}.pt")
+    tmp = os.path.join(directory, f".step_{step}.pt.tmp")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(directory, os.O_RDONLY)
+    os.fsync(fd)  # the rename itself reaches the disk
+    os.close(fd)
+    for old in checkpoint_files(directory)[:-2]:
+        os.remove(old)
+    return path
+
+
+def restore_checkpoint(ckpt: dict, saved: dict, generators: dict) -> dict:
+    """Load a checkpoint into the freshly built objects of `saved` and the RNGs; return its loop state."""
+    for name, obj in saved.items():
+        if name not in ckpt["objects"]:
+            continue  # the buffer of a --no-checkpoint-buffer run
+        if isinstance(obj, torch.Tensor):
+            with torch.no_grad():
+                obj.copy_(ckpt["objects"][name])
+        else:
+            obj.load_state_dict(ckpt["objects"][name])
+    set_rng_state(ckpt["rng"], generators)
+    return ckpt["loop"]
+
+
+def clock_state(start_time: float, update_start: float | None, eval_time: float) -> dict:
+    """The time bookkeeping of summary.json as durations, so that a resumed run adds to them."""
+    now = time.time()
+    return {"wall_time_s": now - start_time, "update_time_s": now - update_start - eval_time if update_start else None}
+
+
+def restore_clock(clock: dict) -> tuple[float, float | None, float]:
+    """(start_time, update_start, eval_time) that continue the durations of clock_state."""
+    now = time.time()
+    return now - clock["wall_time_s"], None if clock["update_time_s"] is None else now - clock["update_time_s"], 0.0
+
+
+class StopSignals:
+    """SIGTERM (SLURM preemption) and SIGINT (Ctrl-C) only set `received`: the training loop finishes its
+    step, writes a checkpoint and stops with status interrupted (exit 130). A second SIGINT stops at once."""
+
+    def __init__(self):
+        self.received: str | None = None
+        self.previous = {s: signal.signal(s, self._handle) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def _handle(self, signum, frame):
+        if self.received is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.received = signal.Signals(signum).name
+
+    def restore(self) -> None:
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+
+
 class Run:
     """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
     console, stop signals, divergence, and when to evaluate and to write checkpoints."""
 
-    def __init__(self, args: Args, check, inert, versions, about=None):
+    def __init__(self, args: "Args", check, inert, versions, about=None):
         """Take a resumed run's flags (--resume), check them, then make the run directory, config.json and the
         TensorBoard writer and seed the RNGs: all before any environment or network exists. From the script:
         check(args) refuses bad flags (ConfigError), inert(args) names the flags given that do nothing with these

@@ -15,8 +15,6 @@ SCRIPTS = ["ddpg_mabn.py", "sac_mabn.py", "crossq_mabn.py", "drqv2_mabn.py", "sd
 BLOCKS = {
     "norm layers": r"^# ---- pasted block: norm layers.*?^# ---- end of pasted block ----$",
     "Q bias": r"^# ---- pasted block: Q bias .*?^# ---- end of pasted block: Q bias ----$",
-    "checkpoints": r"^# ---- pasted block: checkpoints .*?^# ---- end of pasted block: checkpoints ----$",
-    "run setup": r"^# ---- pasted block: run setup .*?^# ---- end of pasted block: run setup and console ----$",
     "run": r"^# ---- pasted block: run \(.*?^# ---- end of pasted block: run ----$",
 }
 
