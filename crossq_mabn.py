@@ -22,9 +22,7 @@ the T passes whose running statistics it keeps: the critic's once per critic upd
 actor's once per actor update with Actor-I in T (300k critic updates at policy delay 3), or, for an actor whose
 Actor-I runs in E, once per T Actor-II. Here every T pass moves the running statistics, but a T Critic-I, and a T
 Actor-II beside a T Actor-I, do not count (the authors' code drops their updates).
-Initialization departs from CrossQ's: its flax Dense layers (CrossQ's, SBX's and the authors' code) start with
-lecun-normal weights and zero biases; here PyTorch's nn.Linear default (uniform weights and biases, a third of that
-weight variance), as EnsembleLinear is shared by all five scripts and changing it would change every archived run.
+Initialization is PyTorch's nn.Linear default, not flax's lecun-normal (README, "Kept as the archived runs had it").
 """
 
 import json
@@ -522,9 +520,7 @@ def main(args: Args) -> dict:
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000 once, apart from training's; the authors' EvalCallback reseeds theirs
-    # before every evaluation with seed_list[n_calls], a list drawn by jax.random.randint(PRNGKey(seed), ...), and
-    # also evaluates at its first call. Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
     eval_env = make_env(args.env_id, args.seed + 10_000, run.video_dir, args.eval_episodes)
     bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
 

@@ -436,8 +436,7 @@ def main(args: Args) -> dict:
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL evaluates only after training
-    # (cleanrl_utils/evals: make_env with seed 0, an unseeded reset). Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
     eval_env = make_env(args.env_id, args.seed + 10_000, run.video_dir, args.eval_episodes)
 
     actor = Actor(env, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)

@@ -552,8 +552,7 @@ def main(args: Args) -> dict:
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = PixelEnv(args.env_id, args.seed, args.frame_stack, args.action_repeat)
-    # the evaluation env is seeded seed + 10_000, apart from training's, where DrQ-v2's train.py and the authors' seed
-    # it with cfg.seed, as the training env. Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
     eval_env = PixelEnv(args.env_id, args.seed + 10_000, args.frame_stack, args.action_repeat)
     if run.video_dir:
         os.makedirs(run.video_dir, exist_ok=True)

@@ -508,8 +508,7 @@ def main(args: Args) -> dict:
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000, apart from training's; CleanRL's sac_continuous_action has no
-    # evaluation (nor a cleanrl_utils/evals entry). Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
     eval_env = make_env(args.env_id, args.seed + 10_000, run.video_dir, args.eval_episodes)
     bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
 

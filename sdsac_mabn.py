@@ -615,8 +615,7 @@ def main(args: Args) -> dict:
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = make_env(args.env_id, args.seed, True, args.max_episode_frames)
-    # the evaluation env is seeded seed + 10_000, apart from training's, where the SD-SAC authors seed theirs with the
-    # run's seed (test_envs.seed(seed)). Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
     eval_env = make_env(args.env_id, args.seed + 10_000, False, args.max_episode_frames, run.video_dir, args.eval_episodes)
     eval_env.reset(seed=args.seed + 10_000)
     # the Q-bias estimate's episodes: the learner's (a training env), reseeded at each evaluation
