@@ -47,7 +47,8 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait for it)"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait
+    for it)"""
     cudagraphs: bool = False
     """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it"""
     track: bool = False
@@ -140,7 +141,11 @@ class Args:
 
 def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
     """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+    return {
+        "env": env.unwrapped.np_random,
+        "action_space": env.action_space.np_random,
+        "eval_env": eval_env.unwrapped.np_random,
+    }
 
 
 def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
@@ -158,7 +163,10 @@ def env_note(args: Args) -> str:
     (README), though gymnasium calls v4 out of date (a warning that show_warnings_once leaves out)."""
     spec = gym.spec(args.env_id)
     if spec.version == 4 and str(spec.entry_point).startswith("gymnasium.envs.mujoco"):
-        return f"{args.env_id}: MuJoCo v4, the version the paper ran (gymnasium's warning that v4 is out of date is not shown)"
+        return (
+            f"{args.env_id}: MuJoCo v4, the version the paper ran "
+            "(gymnasium's warning that v4 is out of date is not shown)"
+        )
     return ""
 
 
@@ -254,7 +262,9 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
 
 
 def norm_config(args: Args, kind: NormKind) -> "NormConfig":
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+    return NormConfig(
+        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax
+    )
 
 
 class Nets(NamedTuple):
@@ -273,7 +283,9 @@ def smoothed(actions: torch.Tensor, actor: Actor, args: Args) -> torch.Tensor:
     """TD3's target policy smoothing (Fujimoto et al., 2018, eq. 14): clipped Gaussian noise on the target action, kept
     in the action bounds. DDPG has none: its Critic-III batch (s', mu'(s')) then lies on the graph of mu', and BN in T
     normalizes it with that degenerate batch's statistics (docs/small-scale/README.md, LQR)."""
-    noise = (torch.randn_like(actions) * args.target_policy_noise).clamp(-args.target_noise_clip, args.target_noise_clip)
+    noise = (torch.randn_like(actions) * args.target_policy_noise).clamp(
+        -args.target_noise_clip, args.target_noise_clip
+    )
     low, high = actor.action_bias - actor.action_scale, actor.action_bias + actor.action_scale
     return torch.maximum(torch.minimum(actions + noise * actor.action_scale, high), low)
 
@@ -330,7 +342,10 @@ def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = 
     its tenth call and replayed after that. backend: torch.compile's (the tests compile with lighter ones)."""
     critic_grads, actor_grads = critic_gradients, actor_gradients
     if args.compile:
-        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+        critic_grads, actor_grads = (
+            compile_gradients(critic_gradients, backend),
+            compile_gradients(actor_gradients, backend),
+        )
 
     def update_critic(data: Batch) -> dict[str, torch.Tensor]:
         optimizers.qf.zero_grad(set_to_none=True)
@@ -350,7 +365,10 @@ def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = 
         # recorded once every graph its calls need is compiled (the first calls may compile up to three per step), and
         # after BatchRenorm's warm-up switch, whose recorded branch a replay repeats
         warmup = 10 + (args.brn_warmup_steps if "brn" in (args.actor_norm, args.critic_norm) else 0)
-        update_critic, update_actor = CudaGraphModule(update_critic, warmup=warmup), CudaGraphModule(update_actor, warmup=warmup)
+        update_critic, update_actor = (
+            CudaGraphModule(update_critic, warmup=warmup),
+            CudaGraphModule(update_actor, warmup=warmup),
+        )
     return show_first_update(nets, update_critic, update_actor, compiled=args.compile)
 
 
@@ -398,7 +416,9 @@ LQR_GRID = 41  # points per axis of the (s, a) grid over [-1, 1]^2 (initial stat
 
 
 @torch.no_grad()
-def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: torch.device, run_dir: str, step: int) -> dict[str, float]:
+def toy_diagnostics(
+    env: gym.Env, actor: Actor, qf: Critic, args: Args, device: torch.device, run_dir: str, step: int
+) -> dict[str, float]:
     """Maze-v0: the training episodes' coverage. LQR-v0: the critic against Q* = lqr_q_star on the grid,
     as ||Q - Q*||_2 / ||Q*||_2 with Q in Critic-I's mode, and the learned gain (least-squares slope of
     the E-mode action over the grid's states) against -K, as |k - (-K)| / K; the landscapes of both
@@ -421,7 +441,16 @@ def toy_diagnostics(env: gym.Env, actor: Actor, qf: Critic, args: Args, device: 
     set_mode(actor, "E")
     pi = actor(torch.as_tensor(axis[:, None], dtype=torch.get_default_dtype(), device=device))[:, 0].cpu().numpy()
     gain, K = float(axis @ pi / (axis @ axis)), lqr_solution(args.gamma)["K"]
-    grids = {"s": s, "a": a, "q_train": q_t, "q_eval": q_e, "q_star": q_star, "policy_s": axis, "policy_a": pi, "optimal_a": -K * axis}
+    grids = {
+        "s": s,
+        "a": a,
+        "q_train": q_t,
+        "q_eval": q_e,
+        "q_star": q_star,
+        "policy_s": axis,
+        "policy_a": pi,
+        "optimal_a": -K * axis,
+    }
     np.savez(os.path.join(run_dir, f"lqr_landscape_{step}.npz"), step=step, **grids)
     q = q_t if args.critic_modes[0] == "T" else q_e
     return {
@@ -443,18 +472,26 @@ def main(args: Args) -> dict:
     qf = Critic(env, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
     nets = Nets(actor, copy.deepcopy(actor).requires_grad_(False), qf, copy.deepcopy(qf).requires_grad_(False))
     optimizers = Optimizers(
-        actor=make_optimizer(actor.parameters(), args, args.learning_rate), qf=make_optimizer(qf.parameters(), args, args.learning_rate)
+        actor=make_optimizer(actor.parameters(), args, args.learning_rate),
+        qf=make_optimizer(qf.parameters(), args, args.learning_rate),
     )
     noise_std = actor.action_scale * args.exploration_noise
-    low, high = torch.as_tensor(env.action_space.low, device=device), torch.as_tensor(env.action_space.high, device=device)
-    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+    low, high = (
+        torch.as_tensor(env.action_space.low, device=device),
+        torch.as_tensor(env.action_space.high, device=device),
+    )
+    rb = ReplayBuffer(
+        args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device
+    )
     update_critic, update_actor = update_steps(nets, optimizers, args)  # eager, --compile or --cudagraphs
 
-    saved = {"actor": actor, "actor_target": nets.actor_target, "qf": qf, "qf_target": nets.qf_target}  # what a checkpoint holds
+    # what a checkpoint holds
+    saved = {"actor": actor, "actor_target": nets.actor_target, "qf": qf, "qf_target": nets.qf_target}
     saved |= {"q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor, "buffer": rb}
     saved |= {"maze": env.unwrapped} if args.env_id == "Maze-v0" else {}  # its visited grid, for the coverage
     run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
-    obs, _ = env.reset(seed=None if run.resumed else args.seed)  # a resumed env's RNG goes on as saved; its episode restarts
+    # a resumed env's RNG goes on as saved; its episode restarts
+    obs, _ = env.reset(seed=None if run.resumed else args.seed)
 
     def evaluation() -> dict[str, float]:
         result = evaluate(actor, qf, eval_env, args, device, run.stop)
@@ -488,7 +525,9 @@ def main(args: Args) -> dict:
                 data = rb.sample(args.batch_size)
                 run.metrics |= update_critic(data)
                 if global_step % args.policy_frequency == 0:
-                    buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    buffer_x = (
+                        rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    )
                     run.metrics |= update_actor(data, buffer_x)
                     update_target(actor, nets.actor_target, args.tau, args.target_norm_stats)
                     update_target(qf, nets.qf_target, args.tau, args.target_norm_stats)
@@ -511,14 +550,17 @@ def check_args(args: Args) -> None:
     if args.actor_modes not in ActorModes.__args__:
         raise ConfigError(f"--actor-modes must be one of {', '.join(ActorModes.__args__)}, got {args.actor_modes!r}.")
     if args.critic_modes not in CriticModes.__args__:
-        raise ConfigError(f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}.")
+        raise ConfigError(
+            f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}."
+        )
     for flag, kind in (("--actor-norm", args.actor_norm), ("--critic-norm", args.critic_norm)):
         if kind not in NormKind.__args__:
             raise ConfigError(f"{flag} must be one of {', '.join(NormKind.__args__)}, got {kind!r}.")
     batch_norms = {"bn", "brn"} & {args.actor_norm, args.critic_norm}
     if args.batch_size < 2 and batch_norms:
         raise ConfigError(
-            f"--batch-size {args.batch_size} is too small for {'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
+            f"--batch-size {args.batch_size} is too small for "
+            f"{'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
         )
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be positive, got {args.batch_size}.")
@@ -527,15 +569,18 @@ def check_args(args: Args) -> None:
     if args.critic_i_mix_ratio > 0:
         if args.critic_modes[0] != "T" or args.critic_norm not in ("bn", "brn"):
             raise ConfigError(
-                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn and Critic-I in T mode (--critic-modes T..)."
+                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn "
+                "and Critic-I in T mode (--critic-modes T..)."
             )
         if args.batch_size // args.critic_i_mix_ratio < 1:
             raise ConfigError(
-                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of at most --batch-size {args.batch_size}."
+                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of "
+                f"at most --batch-size {args.batch_size}."
             )
     if args.learning_starts >= args.total_timesteps:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps}, or no update would ever run."
+            f"--learning-starts {args.learning_starts} must be below "
+            f"--total-timesteps {args.total_timesteps}, or no update would ever run."
         )
     for flag, value in (
         ("--buffer-size", args.buffer_size),
@@ -547,7 +592,9 @@ def check_args(args: Args) -> None:
         if value < 1:
             raise ConfigError(f"{flag} must be positive, got {value}.")
     if args.checkpoint_freq < 0:
-        raise ConfigError(f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}.")
+        raise ConfigError(
+            f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}."
+        )
     for flag, value, interval in (
         ("--seed", args.seed, "[0, inf)"),
         ("--learning-starts", args.learning_starts, "[0, inf)"),
@@ -583,30 +630,37 @@ def check_args(args: Args) -> None:
         given = changed_flags(args, names) if off and args.resume is None else []
         if given:
             raise ConfigError(f"{why}, so {' and '.join(given)} would do nothing: {fix}.")
-    for flag, width in [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]:
+    widths = [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]
+    for flag, width in widths:
         if width < 1:
             raise ConfigError(f"{flag} widths must be positive, got {width}.")
     if args.env_id not in gym.registry:
         raise ConfigError(
-            f"unknown --env-id {args.env_id!r}; gymnasium.pprint_registry() lists the valid ids (e.g. Hopper-v4, Humanoid-v4)."
+            f"unknown --env-id {args.env_id!r}; gymnasium.pprint_registry() "
+            "lists the valid ids (e.g. Hopper-v4, Humanoid-v4)."
         )
     probe = gym.make(args.env_id)
     space = probe.action_space
     probe.close()
     if not isinstance(space, gym.spaces.Box):
         raise ConfigError(
-            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (for discrete actions, sdsac_mabn.py trains on Atari games: --env-id ALE/<Game>-v5)."
+            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (for "
+            "discrete actions, sdsac_mabn.py trains on Atari games: --env-id ALE/<Game>-v5)."
         )
     if args.cudagraphs and not args.compile:
         raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
     if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
-        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
+        raise ConfigError(
+            "--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given)."
+        )
     # The online actor's running statistics move only in Actor-I's T pass: Actor-II runs the target actor (its T pass
     # moves the target's statistics, which --target-norm-stats then averages, overwrites or keeps) and acting runs in E.
     if args.actor_modes[0] == "E" and args.actor_norm in ("bn", "brn"):
         print(
-            f"warning: with --actor-modes {args.actor_modes} no pass updates the online actor's running statistics (Actor-I "
-            "runs in E and Actor-II is the target actor), so acting and evaluation normalize with their initial values.",
+            f"warning: with --actor-modes {args.actor_modes} no pass "
+            "updates the online actor's running statistics (Actor-I "
+            "runs in E and Actor-II is the target actor), so acting "
+            "and evaluation normalize with their initial values.",
             file=sys.stderr,
         )
 
@@ -670,7 +724,9 @@ class LQREnv(gym.Env):
         return np.array([self.s], np.float32), reward, False, False, {}
 
 
-def lqr_solution(gamma: float, A: float = LQREnv.A, B: float = LQREnv.B, Q: float = LQREnv.Q, R: float = LQREnv.R) -> dict[str, float]:
+def lqr_solution(
+    gamma: float, A: float = LQREnv.A, B: float = LQREnv.B, Q: float = LQREnv.Q, R: float = LQREnv.R
+) -> dict[str, float]:
     """The appendix's Riccati solution. In cost terms V(s) = P s^2 with gamma B^2 P^2 + (R (1 - gamma A^2)
     - gamma Q B^2) P - Q R = 0, and the cost-to-go of (s, a) is Q_s s^2 + R_a a^2 + 2 N s a with
     Q_s = Q + gamma A^2 P, R_a = R + gamma B^2 P, N = gamma A B P. Our reward is minus the cost, so
@@ -849,8 +905,9 @@ class MemberBatchNorm(nn.BatchNorm1d):
 
 
 def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor | None, eps: float):
-    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a group norm
-    with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached, [members * features]."""
+    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a
+    group norm with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached,
+    [members * features]."""
     c, n = x.shape[0] * x.shape[1], x.shape[2]
     if torch.compiler.is_compiling():  # the same math as plain ops, which inductor fuses; its group norm runs slower
         var, mean = torch.var_mean(x.reshape(c, n), dim=1, unbiased=False, keepdim=True)
@@ -875,7 +932,14 @@ class BatchRenorm(MemberBatchNorm):
     """
 
     def __init__(
-        self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float, counts_forwards: bool = True
+        self,
+        features: int,
+        momentum: float,
+        eps: float,
+        warmup_steps: int,
+        rmax: float,
+        dmax: float,
+        counts_forwards: bool = True,
     ):
         super().__init__(features, eps=eps, momentum=momentum)
         self.warmup_steps, self.rmax, self.dmax, self.counts_forwards = warmup_steps, rmax, dmax, counts_forwards
@@ -949,7 +1013,9 @@ def make_norm(cfg: NormConfig, members: int, features: int) -> nn.Module:
         momentum = 0.01 if cfg.momentum is None else cfg.momentum
         eps = 1e-3 if cfg.eps is None else cfg.eps
         counts_forwards = cfg.brn_count == "forwards"
-        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards)
+        return BatchRenorm(
+            members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards
+        )
     if cfg.kind == "ln":
         return MemberLayerNorm(members, features)
     return nn.Identity()
@@ -1033,9 +1099,12 @@ class PassTrace:
 
     def __enter__(self) -> "PassTrace":
         self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
-        for name, net in self.nets.items():
-            layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)] if self.use_hooks else []
-            self.hooks += [layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)]
+        batch_norms = nn.modules.batchnorm._BatchNorm
+        for name, net in self.nets.items() if self.use_hooks else ():
+            layers = [m for m in net.modules() if isinstance(m, batch_norms)]
+            self.hooks += [
+                layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)
+            ]
         return self
 
     def recorder(self, name: str, net: nn.Module, index: int):
@@ -1142,17 +1211,21 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
 
 
-def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
-    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
-    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
-    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
-    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+def soft_returns(
+    rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False
+) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to the
+    episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds it
+    at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
     Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
-    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
-    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias curve),
+    G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more
+    than the soft target y = r + gamma (Q' - alpha log pi') holds."""
     if same_step:
-        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
+        return discounted_returns(
+            list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma
+        )
     extra = np.zeros(len(rewards))
     for t in reversed(range(len(rewards) - n)):
         extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
@@ -1241,7 +1314,15 @@ class Progress:
     the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
     ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
 
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
+    def __init__(
+        self,
+        total: int,
+        start: int = 0,
+        unit: str = "step",
+        every_s: float = 60.0,
+        stream=None,
+        window_s: float = 120.0,
+    ):
         self.stream = stream or sys.stdout
         self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
         self.every_s = 0.5 if self.tty else every_s
@@ -1276,7 +1357,8 @@ class Progress:
         else:
             eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
         return (
-            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  {sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
+            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  "
+            f"{sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
         )
 
     def write(self, text: str, end: str = "\n") -> None:
@@ -1322,7 +1404,10 @@ def read_checkpoint(path: str) -> dict:
     if os.path.isdir(path):
         found = checkpoint_files(os.path.join(path, "checkpoints"))
         if not found:
-            raise ConfigError(f"--resume {path}: the run directory holds no checkpoints/step_*.pt (was it run with --checkpoint-freq 0?).")
+            raise ConfigError(
+                f"--resume {path}: the run directory holds no "
+                "checkpoints/step_*.pt (was it run with --checkpoint-freq 0?)."
+            )
         path = found[-1]
     if not os.path.isfile(path):
         raise ConfigError(f"--resume {path}: no such checkpoint file or run directory.")
@@ -1337,7 +1422,8 @@ def read_checkpoint(path: str) -> dict:
     if ckpt["format"] != CHECKPOINT_FORMAT:
         relation = "newer" if ckpt["format"] > CHECKPOINT_FORMAT else "older"
         raise ConfigError(
-            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume it with the script version that wrote it."
+            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume "
+            "it with the script version that wrote it."
         )
     if ckpt["script"] != os.path.basename(__file__):
         raise ConfigError(f"checkpoint {path} was written by {ckpt['script']}, not {os.path.basename(__file__)}.")
@@ -1356,7 +1442,8 @@ def resume_args(args: "Args") -> "tuple[Args, dict | None]":
     refused = sorted(f"--{k.replace('_', '-')}" for k in changed if k not in RESUMABLE_FLAGS)
     if refused:
         raise ConfigError(
-            f"cannot resume {ckpt['path']} with {', '.join(refused)} changed: that would change the run (on resume only "
+            f"cannot resume {ckpt['path']} with {', '.join(refused)} "
+            "changed: that would change the run (on resume only "
             f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_FLAGS)} may differ)."
         )
     merged = {k: saved.get(k, v) for k, v in given.items()} | changed | {"resume": ckpt["path"]}
@@ -1383,7 +1470,8 @@ def rng_state(generators: dict) -> dict:
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
         "generators": {
-            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state for name, g in generators.items()
+            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state
+            for name, g in generators.items()
         },
     }
 
@@ -1523,12 +1611,21 @@ class Run:
         # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
         self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
         if not self.ckpt:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+            self.writer.add_text(
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            )
         self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
         self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
-        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+        self.summary = {
+            "status": "running",
+            "steps": 0,
+            "updates": 0,
+            "final_eval_return": None,
+            "best_eval_return": None,
+        }
         self.metrics: dict = {}  # the latest value of each loss and diagnostic: main updates it, checkpoints save it
-        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.counters: dict[str, int] = {}
         self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
 
     def resume(self, saved: dict, generators: dict) -> None:
@@ -1577,7 +1674,9 @@ class Run:
                 self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
                 self.progress.restart(step * every)
                 self.progress.warmup_until = None
-                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+                self.progress.write(
+                    f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here"
+                )
             self.summary["steps"], self.in_step = (step + 1) * every, True
             yield step
             self.in_step = False
@@ -1657,7 +1756,12 @@ class Run:
     def checkpoint(self) -> str:
         saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
         clock = clock_state(self.start_time, self.update_start, self.eval_time)
-        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        loop = {
+            "summary": self.summary,
+            "metrics": self.metrics,
+            "clock": clock,
+            "eval_due": self.eval_pending,
+        } | self.counters
         return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
 
     def __exit__(self, kind, error, traceback) -> bool:

@@ -74,9 +74,11 @@ class Args:
     """save the networks' state dicts to `<run dir>/model.pt` at the end"""
 
     env_id: str = "hopper_hop"
-    """a DeepMind Control Suite task as domain_task (hopper_hop, quadruped_run, cartpole_swingup_sparse, ...) or reach_duplo"""
+    """a DeepMind Control Suite task as domain_task (hopper_hop, quadruped_run, cartpole_swingup_sparse, ...) or
+    reach_duplo"""
     total_timesteps: int = 3_100_000
-    """FRAMES of the whole run, as DrQ-v2 counts them (one agent step is --action-repeat frames); 3.1M is DrQ-v2's medium tasks"""
+    """FRAMES of the whole run, as DrQ-v2 counts them (one agent step is --action-repeat frames); 3.1M is DrQ-v2's
+    medium tasks"""
     buffer_size: int = 1_000_000
     """replay buffer capacity in frames: one per transition, plus one per episode for its first observation"""
     gamma: float = 0.99
@@ -122,7 +124,8 @@ class Args:
     critic_norm: NormKind = "bn"
     """norm layers of the Q heads; none is the paper's Origin"""
     encoder_norm: Literal["none", "bn"] = "none"
-    """BatchNorm2d after each conv of the encoder (not in DrQ-v2 or the paper); the encoder is always in T mode during updates"""
+    """BatchNorm2d after each conv of the encoder (not in DrQ-v2 or the paper); the encoder is always in T mode during
+    updates"""
     norm_position: Literal["after-linear", "before-linear"] = "after-linear"
     """Linear -> Norm -> ReLU (the paper's), or Norm -> Linear -> ReLU with the head's input normalized too"""
     bn_momentum: float | None = None
@@ -314,8 +317,8 @@ class Critic(nn.Module):
         return self.heads(x)[..., 0]
 
     def critic_i_q(self, x: torch.Tensor, letter: str) -> torch.Tensor:
-        """min_k Q_k from the heads' input x as Critic-I computes it, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        """min_k Q_k from the heads' input x as Critic-I computes it, moving no running statistic: in E with the running
+        statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
         if letter == "T":
             return self.heads.with_batch_stats(x, self.critic_i_batch)[..., 0].min(0).values
         set_mode(self, "E")
@@ -333,7 +336,9 @@ def noisy_action(mu: torch.Tensor, std: float, clip: float | None) -> torch.Tens
 
 
 def norm_config(args: Args, kind: NormKind) -> "NormConfig":
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+    return NormConfig(
+        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax
+    )
 
 
 class Nets(NamedTuple):
@@ -345,8 +350,12 @@ class Nets(NamedTuple):
 
 def make_nets(obs_shape: tuple[int, int, int], act_dim: int, args: Args, device: torch.device) -> Nets:
     encoder = Encoder(obs_shape, args.encoder_norm).to(device)
-    actor = Actor(encoder.repr_dim, act_dim, args.feature_dim, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
-    critic = Critic(encoder.repr_dim, act_dim, args.feature_dim, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
+    actor = Actor(
+        encoder.repr_dim, act_dim, args.feature_dim, args.actor_hidden, norm_config(args, args.actor_norm)
+    ).to(device)
+    critic = Critic(
+        encoder.repr_dim, act_dim, args.feature_dim, args.critic_hidden, norm_config(args, args.critic_norm)
+    ).to(device)
     critic_target = copy.deepcopy(critic)
     critic_target.requires_grad_(False)
     return Nets(encoder, actor, critic, critic_target)
@@ -440,7 +449,9 @@ def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = 
     and the optimizer steps run eagerly around them. backend: torch.compile's (the tests compile with a lighter one)."""
     encoder_pass, critic_passes, actor_passes = encode, critic_loss, actor_loss
     if args.compile:
-        encoder_pass, critic_passes, actor_passes = (compile_graph(f, backend) for f in (encode, critic_loss, actor_loss))
+        encoder_pass, critic_passes, actor_passes = (
+            compile_graph(f, backend) for f in (encode, critic_loss, actor_loss)
+        )
 
     def update_critic(data: Batch, std: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         h, next_h = encoder_pass(nets.encoder, data)
@@ -453,7 +464,8 @@ def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = 
         return h.detach(), metrics
 
     def update_actor(h: torch.Tensor, data: Batch, buffer_x: Batch | None, std: float) -> dict[str, torch.Tensor]:
-        nets.critic.requires_grad_(False)  # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
+        # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
+        nets.critic.requires_grad_(False)
         loss, metrics = actor_passes(h, data, buffer_x, nets, std, args)
         nets.critic.requires_grad_(True)
         optimizers.actor.zero_grad(set_to_none=True)
@@ -510,7 +522,12 @@ def obs_tensor(obs: np.ndarray, device: torch.device) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate(
-    nets: Nets, env: PixelEnv, args: Args, device: torch.device, stop: "StopSignals | None" = None, video_path: str | None = None
+    nets: Nets,
+    env: PixelEnv,
+    args: Args,
+    device: torch.device,
+    stop: "StopSignals | None" = None,
+    video_path: str | None = None,
 ) -> dict[str, float]:
     """Deterministic episodes (the mean action), every network in E mode; then the normalized Q bias over every
     state of the episodes, with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end.
@@ -565,10 +582,13 @@ def main(args: Args) -> dict:
     )
     frame_shape = (3, *env.obs_shape[1:])
     storage = buffer_device(args.buffer_size * math.prod(frame_shape), device)  # frames on the GPU when they fit there
-    rb = FrameReplayBuffer(args.buffer_size, frame_shape, env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed, storage)
+    rb = FrameReplayBuffer(
+        args.buffer_size, frame_shape, env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed, storage
+    )
     update_critic, update_actor = update_steps(nets, optimizers, args)  # eager or --compile
 
-    saved = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers._asdict().items()}  # what a checkpoint holds
+    # what a checkpoint holds
+    saved = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers._asdict().items()}
     saved |= {"buffer": rb}
     run.counters["next_log"] = 0  # the first frame whose update logs its losses (a resumed run reads the saved one)
     run.resume(saved, env_generators(env, eval_env, rb))  # under --resume: all of it as the checkpoint saved it
@@ -611,8 +631,11 @@ def main(args: Args) -> dict:
             # training: every --update-every-steps agent steps once the seed frames are collected
             if step >= seed_steps and step % args.update_every_steps == 0:
                 data = rb.sample(args.batch_size, device)
-                buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
-                h, critic_metrics = update_critic(data, std)  # h: s_t's features (detached), which the actor step reuses
+                buffer_x = (
+                    rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
+                )
+                # h: s_t's features (detached), which the actor step reuses
+                h, critic_metrics = update_critic(data, std)
                 run.metrics |= critic_metrics | update_actor(h, data, buffer_x, std)
                 update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
                 run.count_update()
@@ -687,7 +710,9 @@ class FrameReplayBuffer:
         storage: torch.device | None = None,
     ):
         self.capacity, self.frame_stack, self.n_step, self.gamma = capacity, frame_stack, n_step, gamma
-        self.frames = torch.empty((capacity, *frame_shape), dtype=torch.uint8, device="cpu" if storage is None else storage)
+        self.frames = torch.empty(
+            (capacity, *frame_shape), dtype=torch.uint8, device="cpu" if storage is None else storage
+        )
         self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.env_discounts = np.ones(capacity, dtype=np.float32)
@@ -731,7 +756,8 @@ class FrameReplayBuffer:
         return ok & ~open_window
 
     def _stack(self, end: np.ndarray, start: np.ndarray) -> np.ndarray:
-        """The slots [len(end), frame_stack] of the stacks ending at frame counts `end`, repeating the episode's first frame."""
+        """The slots [len(end), frame_stack] of the stacks ending at frame counts `end`, repeating the episode's first
+        frame."""
         offsets = np.arange(self.frame_stack - 1, -1, -1)
         return np.maximum(end[:, None] - offsets, start[:, None]) % self.capacity
 
@@ -762,7 +788,9 @@ class FrameReplayBuffer:
         frame_slots, values = self.indices(j)
         idx = to_device(torch.from_numpy(frame_slots.reshape(-1)), self.frames.device)
         pinned = self.frames.device.type == "cpu" and device.type == "cuda"  # a host gather bound for a GPU
-        stacks = torch.empty((len(idx), *self.frames.shape[1:]), dtype=torch.uint8, device=self.frames.device, pin_memory=pinned)
+        stacks = torch.empty(
+            (len(idx), *self.frames.shape[1:]), dtype=torch.uint8, device=self.frames.device, pin_memory=pinned
+        )
         torch.index_select(self.frames, 0, idx, out=stacks)
         obs, next_obs = stacks.to(device, non_blocking=True).view(2, len(j), -1, *self.frames.shape[2:])
         values = to_device(torch.from_numpy(values).to(torch.get_default_dtype()), device)
@@ -774,7 +802,10 @@ class FrameReplayBuffer:
         the sampling RNG is saved with the other RNGs."""
         n = min(self.written, self.capacity)
         arrays = ("frames", "actions", "rewards", "env_discounts", "episode_start")
-        return {k: filled_part(getattr(self, k), n) for k in arrays} | {"written": self.written, "open_episode": self.open_episode}
+        return {k: filled_part(getattr(self, k), n) for k in arrays} | {
+            "written": self.written,
+            "open_episode": self.open_episode,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.written, self.open_episode = state["written"], state["open_episode"]
@@ -803,8 +834,8 @@ def describe_memory(rb: FrameReplayBuffer) -> str:
     where = "in host memory, committed as the buffer fills" if on_host else f"on {rb.frames.device}, allocated at once"
     return (
         f"replay buffer: {rb.capacity} frames x {per_slot:.0f} B = {rb.nbytes / 2**30:.2f} GiB at capacity "
-        f"({per_slot / frame_bytes:.3f}x one {'x'.join(map(str, rb.frames.shape[1:]))} uint8 frame per slot; "
-        f"frames {where})"
+        f"({per_slot / frame_bytes:.3f}x one {'x'.join(map(str, rb.frames.shape[1:]))} "
+        f"uint8 frame per slot; frames {where})"
     )
 
 
@@ -813,7 +844,9 @@ def check_args(args: Args) -> None:
     if args.actor_modes not in ActorModes.__args__:
         raise ConfigError(f"--actor-modes must be one of {', '.join(ActorModes.__args__)}, got {args.actor_modes!r}.")
     if args.critic_modes not in CriticModes.__args__:
-        raise ConfigError(f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}.")
+        raise ConfigError(
+            f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}."
+        )
     for flag, kind in (("--actor-norm", args.actor_norm), ("--critic-norm", args.critic_norm)):
         if kind not in NormKind.__args__:
             raise ConfigError(f"{flag} must be one of {', '.join(NormKind.__args__)}, got {kind!r}.")
@@ -822,7 +855,8 @@ def check_args(args: Args) -> None:
     batch_norms = {"bn", "brn"} & {args.actor_norm, args.critic_norm, args.encoder_norm}
     if args.batch_size < 2 and batch_norms:
         raise ConfigError(
-            f"--batch-size {args.batch_size} is too small for {'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
+            f"--batch-size {args.batch_size} is too small for "
+            f"{'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
         )
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be positive, got {args.batch_size}.")
@@ -831,11 +865,13 @@ def check_args(args: Args) -> None:
     if args.critic_i_mix_ratio > 0:
         if args.critic_modes[0] != "T" or args.critic_norm not in ("bn", "brn"):
             raise ConfigError(
-                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn and Critic-I in T mode (--critic-modes T..)."
+                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn "
+                "and Critic-I in T mode (--critic-modes T..)."
             )
         if args.batch_size // args.critic_i_mix_ratio < 1:
             raise ConfigError(
-                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of at most --batch-size {args.batch_size}."
+                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of "
+                f"at most --batch-size {args.batch_size}."
             )
     for flag, value in (
         ("--total-timesteps", args.total_timesteps),
@@ -851,7 +887,9 @@ def check_args(args: Args) -> None:
         if value < 1:
             raise ConfigError(f"{flag} must be positive, got {value}.")
     if args.checkpoint_freq < 0:
-        raise ConfigError(f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}.")
+        raise ConfigError(
+            f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}."
+        )
     for flag, value, interval in (
         ("--seed", args.seed, "[0, inf)"),
         ("--learning-starts", args.learning_starts, "[0, inf)"),
@@ -880,26 +918,31 @@ def check_args(args: Args) -> None:
         given = changed_flags(args, names) if off and args.resume is None else []
         if given:
             raise ConfigError(f"{why}, so {' and '.join(given)} would do nothing: {fix}.")
-    for flag, width in [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]:
+    widths = [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]
+    for flag, width in widths:
         if width < 1:
             raise ConfigError(f"{flag} widths must be positive, got {width}.")
     if args.learning_starts >= args.total_timesteps:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps} (both in frames), or no update would ever run."
+            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps} (both in "
+            "frames), or no update would ever run."
         )
     if args.learning_starts // args.action_repeat < args.n_step:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} frames are {args.learning_starts // args.action_repeat} agent steps, fewer than --n-step {args.n_step}: no complete n-step window exists at the first update."
+            f"--learning-starts {args.learning_starts} frames are {args.learning_starts // args.action_repeat} agent "
+            f"steps, fewer than --n-step {args.n_step}: no complete n-step window exists at the first update."
         )
     if args.buffer_size <= args.frame_stack + args.n_step:
         raise ConfigError(
-            f"--buffer-size {args.buffer_size} cannot hold one frame stack and n-step window; use more than --frame-stack + --n-step = {args.frame_stack + args.n_step} frames."
+            f"--buffer-size {args.buffer_size} cannot hold one frame stack and n-step window; use more than "
+            f"--frame-stack + --n-step = {args.frame_stack + args.n_step} frames."
         )
     try:
         schedule(args.stddev_schedule, 0)
     except ValueError:
         raise ConfigError(
-            f"--stddev-schedule {args.stddev_schedule!r} is not a DrQ-v2 schedule: use a number, linear(init,final,steps) or step_linear(init,final1,steps1,final2,steps2), with stds >= 0 and steps > 0."
+            f"--stddev-schedule {args.stddev_schedule!r} is not a DrQ-v2 schedule: use a number, "
+            "linear(init,final,steps) or step_linear(init,final1,steps1,final2,steps2), with stds >= 0 and steps > 0."
         ) from None
     # the frames alone, for as many slots as this run can fill (DMC episodes are hundreds of agent steps,
     # each adding one first frame)
@@ -908,15 +951,18 @@ def check_args(args: Args) -> None:
         physical = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         if needed > 0.9 * physical:
             raise ConfigError(
-                f"--buffer-size {args.buffer_size} needs {needed / 2**30:.1f} GiB of frames but this machine has {physical / 2**30:.1f} GiB of memory; lower --buffer-size."
+                f"--buffer-size {args.buffer_size} needs {needed / 2**30:.1f} GiB of frames but this machine has "
+                f"{physical / 2**30:.1f} GiB of memory; lower --buffer-size."
             )
     tasks = dmc_tasks()
     if args.env_id not in tasks:
         raise ConfigError(f"unknown --env-id {args.env_id!r}; valid ids are {', '.join(sorted(tasks))}.")
     check_rendering()
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+    # Actor-I and Actor-II are the only T passes of the actor
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):
         print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass "
+            "normalizes with their initial values.",
             file=sys.stderr,
         )
 
@@ -1040,8 +1086,9 @@ class MemberBatchNorm(nn.BatchNorm1d):
 
 
 def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor | None, eps: float):
-    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a group norm
-    with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached, [members * features]."""
+    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a
+    group norm with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached,
+    [members * features]."""
     c, n = x.shape[0] * x.shape[1], x.shape[2]
     if torch.compiler.is_compiling():  # the same math as plain ops, which inductor fuses; its group norm runs slower
         var, mean = torch.var_mean(x.reshape(c, n), dim=1, unbiased=False, keepdim=True)
@@ -1066,7 +1113,14 @@ class BatchRenorm(MemberBatchNorm):
     """
 
     def __init__(
-        self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float, counts_forwards: bool = True
+        self,
+        features: int,
+        momentum: float,
+        eps: float,
+        warmup_steps: int,
+        rmax: float,
+        dmax: float,
+        counts_forwards: bool = True,
     ):
         super().__init__(features, eps=eps, momentum=momentum)
         self.warmup_steps, self.rmax, self.dmax, self.counts_forwards = warmup_steps, rmax, dmax, counts_forwards
@@ -1140,7 +1194,9 @@ def make_norm(cfg: NormConfig, members: int, features: int) -> nn.Module:
         momentum = 0.01 if cfg.momentum is None else cfg.momentum
         eps = 1e-3 if cfg.eps is None else cfg.eps
         counts_forwards = cfg.brn_count == "forwards"
-        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards)
+        return BatchRenorm(
+            members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards
+        )
     if cfg.kind == "ln":
         return MemberLayerNorm(members, features)
     return nn.Identity()
@@ -1224,9 +1280,12 @@ class PassTrace:
 
     def __enter__(self) -> "PassTrace":
         self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
-        for name, net in self.nets.items():
-            layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)] if self.use_hooks else []
-            self.hooks += [layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)]
+        batch_norms = nn.modules.batchnorm._BatchNorm
+        for name, net in self.nets.items() if self.use_hooks else ():
+            layers = [m for m in net.modules() if isinstance(m, batch_norms)]
+            self.hooks += [
+                layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)
+            ]
         return self
 
     def recorder(self, name: str, net: nn.Module, index: int):
@@ -1333,17 +1392,21 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
 
 
-def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
-    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
-    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
-    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
-    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+def soft_returns(
+    rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False
+) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to the
+    episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds it
+    at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
     Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
-    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
-    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias curve),
+    G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more
+    than the soft target y = r + gamma (Q' - alpha log pi') holds."""
     if same_step:
-        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
+        return discounted_returns(
+            list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma
+        )
     extra = np.zeros(len(rewards))
     for t in reversed(range(len(rewards) - n)):
         extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
@@ -1432,7 +1495,15 @@ class Progress:
     the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
     ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
 
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
+    def __init__(
+        self,
+        total: int,
+        start: int = 0,
+        unit: str = "step",
+        every_s: float = 60.0,
+        stream=None,
+        window_s: float = 120.0,
+    ):
         self.stream = stream or sys.stdout
         self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
         self.every_s = 0.5 if self.tty else every_s
@@ -1467,7 +1538,8 @@ class Progress:
         else:
             eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
         return (
-            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  {sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
+            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  "
+            f"{sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
         )
 
     def write(self, text: str, end: str = "\n") -> None:
@@ -1513,7 +1585,10 @@ def read_checkpoint(path: str) -> dict:
     if os.path.isdir(path):
         found = checkpoint_files(os.path.join(path, "checkpoints"))
         if not found:
-            raise ConfigError(f"--resume {path}: the run directory holds no checkpoints/step_*.pt (was it run with --checkpoint-freq 0?).")
+            raise ConfigError(
+                f"--resume {path}: the run directory holds no "
+                "checkpoints/step_*.pt (was it run with --checkpoint-freq 0?)."
+            )
         path = found[-1]
     if not os.path.isfile(path):
         raise ConfigError(f"--resume {path}: no such checkpoint file or run directory.")
@@ -1528,7 +1603,8 @@ def read_checkpoint(path: str) -> dict:
     if ckpt["format"] != CHECKPOINT_FORMAT:
         relation = "newer" if ckpt["format"] > CHECKPOINT_FORMAT else "older"
         raise ConfigError(
-            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume it with the script version that wrote it."
+            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume "
+            "it with the script version that wrote it."
         )
     if ckpt["script"] != os.path.basename(__file__):
         raise ConfigError(f"checkpoint {path} was written by {ckpt['script']}, not {os.path.basename(__file__)}.")
@@ -1547,7 +1623,8 @@ def resume_args(args: "Args") -> "tuple[Args, dict | None]":
     refused = sorted(f"--{k.replace('_', '-')}" for k in changed if k not in RESUMABLE_FLAGS)
     if refused:
         raise ConfigError(
-            f"cannot resume {ckpt['path']} with {', '.join(refused)} changed: that would change the run (on resume only "
+            f"cannot resume {ckpt['path']} with {', '.join(refused)} "
+            "changed: that would change the run (on resume only "
             f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_FLAGS)} may differ)."
         )
     merged = {k: saved.get(k, v) for k, v in given.items()} | changed | {"resume": ckpt["path"]}
@@ -1574,7 +1651,8 @@ def rng_state(generators: dict) -> dict:
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
         "generators": {
-            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state for name, g in generators.items()
+            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state
+            for name, g in generators.items()
         },
     }
 
@@ -1714,12 +1792,21 @@ class Run:
         # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
         self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
         if not self.ckpt:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+            self.writer.add_text(
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            )
         self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
         self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
-        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+        self.summary = {
+            "status": "running",
+            "steps": 0,
+            "updates": 0,
+            "final_eval_return": None,
+            "best_eval_return": None,
+        }
         self.metrics: dict = {}  # the latest value of each loss and diagnostic: main updates it, checkpoints save it
-        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.counters: dict[str, int] = {}
         self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
 
     def resume(self, saved: dict, generators: dict) -> None:
@@ -1768,7 +1855,9 @@ class Run:
                 self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
                 self.progress.restart(step * every)
                 self.progress.warmup_until = None
-                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+                self.progress.write(
+                    f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here"
+                )
             self.summary["steps"], self.in_step = (step + 1) * every, True
             yield step
             self.in_step = False
@@ -1848,7 +1937,12 @@ class Run:
     def checkpoint(self) -> str:
         saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
         clock = clock_state(self.start_time, self.update_start, self.eval_time)
-        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        loop = {
+            "summary": self.summary,
+            "metrics": self.metrics,
+            "clock": clock,
+            "eval_due": self.eval_pending,
+        } | self.counters
         return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
 
     def __exit__(self, kind, error, traceback) -> bool:

@@ -94,7 +94,8 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait for it)"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait
+    for it)"""
     track: bool = False
     """log to Weights and Biases as well (needs `pip install wandb`)"""
     wandb_project_name: str = "ma-bn"
@@ -209,54 +210,16 @@ class Args:
 def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
     """The numpy Generators of the environments (no-op resets draw from them), which a checkpoint saves
     besides the global RNGs. ALE's own emulator state restarts with the env (sticky actions are off)."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+    return {
+        "env": env.unwrapped.np_random,
+        "action_space": env.action_space.np_random,
+        "eval_env": eval_env.unwrapped.np_random,
+    }
 
 
-class EpisodicLife(gym.Wrapper):
-    """DQN's episodic life, for training only: a lost life ends the learner's episode (a termination), and
-    reset() then goes on with the same game by one no-op step instead of restarting it."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.lives, self.game_over = 0, True
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.game_over = terminated or truncated
-        life_lost = 0 < info["lives"] < self.lives
-        self.lives = info["lives"]
-        return obs, reward, terminated or life_lost, truncated, info
-
-    def reset(self, **kwargs):
-        if self.game_over:
-            obs, info = self.env.reset(**kwargs)
-        else:
-            obs, _, terminated, truncated, info = self.env.step(0)  # action 0 is NOOP in every ALE game
-            if terminated or truncated:
-                obs, info = self.env.reset(**kwargs)
-        self.lives, self.game_over = info["lives"], False
-        return obs, info
-
-
-class FireReset(gym.Wrapper):
-    """Press FIRE after every reset, as both references do (the SD-SAC authors' FireResetEnv, CleanRL's via
-    SB3): Breakout and games like it stand still until FIRE is pressed, and a greedy policy that never picks
-    FIRE would stall a whole evaluation game until ALE's frame cap. Wrapping EpisodicLife, it follows every
-    lost life in training; in evaluation a game's start (as theirs). Only games with FIRE get it."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.fire = env.unwrapped.get_action_meanings().index("FIRE")
-
-    def reset(self, **kwargs):
-        self.env.reset(**kwargs)
-        obs, _, terminated, truncated, info = self.env.step(self.fire)
-        if terminated or truncated:  # FIRE itself ended the episode (a lost life): begin the next one
-            obs, info = self.env.reset()
-        return obs, info
-
-
-def make_env(env_id: str, seed: int, train: bool, max_frames: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
+def make_env(
+    env_id: str, seed: int, train: bool, max_frames: int, video_dir: str | None = None, video_every: int = 1
+) -> gym.Env:
     """The standard Atari preprocessing. Training adds episodic life and sign-clipped rewards; evaluation
     plays full games with raw rewards. The episode statistics are those of full games and raw rewards."""
     env = gym.make(
@@ -268,7 +231,9 @@ def make_env(env_id: str, seed: int, train: bool, max_frames: int, video_dir: st
     )
     if video_dir:
         # episode 0 is the seeding reset in main(); evaluation k's first episode is then 1 + k * video_every
-        env = gym.wrappers.RecordVideo(env, video_dir, episode_trigger=lambda ep: ep > 0 and (ep - 1) % video_every == 0)
+        env = gym.wrappers.RecordVideo(
+            env, video_dir, episode_trigger=lambda ep: ep > 0 and (ep - 1) % video_every == 0
+        )
     env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
     env = gym.wrappers.RecordEpisodeStatistics(env)
     if train:
@@ -299,7 +264,8 @@ class Encoder(nn.Module):
             self.out_dim = self.net(torch.zeros(1, *obs_shape)).shape[1]
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs.to(torch.get_default_dtype()) / 255.0)  # the authors' code feeds raw 0-255 pixels (module docstring)
+        # the authors' code feeds raw 0-255 pixels (module docstring)
+        return self.net(obs.to(torch.get_default_dtype()) / 255.0)
 
 
 class Actor(nn.Module):
@@ -325,8 +291,9 @@ class TwinCritic(nn.Module):
         return self.net(features)
 
     def critic_i_q(self, features: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E
+        with the running statistics, in T with the batch statistics of the last Critic-I batch (the Q the
+        actor was trained on)."""
         if letter == "T":
             q = self.net.with_batch_stats(features, self.critic_i_batch)
         else:
@@ -385,7 +352,9 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
 
 
 def norm_config(args: Args, kind: NormKind) -> "NormConfig":
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
+    return NormConfig(
+        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax
+    )
 
 
 class Nets(NamedTuple):
@@ -418,9 +387,9 @@ def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -
         # Actor-II: the current policy's probabilities at s_{t+n}
         set_mode(actor, args.actor_modes[1], "Actor-II")
         next_probs, next_log_probs, _ = policy(actor(encoder(data.next_obs)))
-        # Critic-III: soft target y = R + gamma^m (1 - terminated) sum_a pi(a|s') (Qbar_target(s', a) - alpha log pi(a|s')),
-        # s' = s_{t+m}, m <= n steps (data.discounts holds gamma^m (1 - terminated))
-        # The target encoder has no norm layer, so one pass over s_{t+n} and s_t is two passes' worth.
+        # Critic-III: soft target y = R + gamma^m (1 - terminated) sum_a pi(a|s') (Qbar_target(s', a) - alpha log
+        # pi(a|s')), s' = s_{t+m}, m <= n steps (data.discounts holds gamma^m (1 - terminated)) The target encoder has
+        # no norm layer, so one pass over s_{t+n} and s_t is two passes' worth.
         target_features = encoder_target(torch.cat([data.next_obs, data.obs]) if args.q_clip else data.next_obs)
         set_mode(qf_target, args.critic_modes[2], "Critic-III")
         next_q = twin_reduce(qf_target(target_features[: len(data.obs)]), args.avg_q)
@@ -442,7 +411,9 @@ def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -
     return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
 
 
-def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature: Temperature, args: Args) -> dict[str, torch.Tensor]:
+def actor_gradients(
+    data: Batch, buffer_x: Batch | None, nets: Nets, temperature: Temperature, args: Args
+) -> dict[str, torch.Tensor]:
     """The actor update's passes (Actor-I, Critic-I), the actor and temperature losses and their gradients."""
     encoder, actor, qf = nets.encoder, nets.actor, nets.qf
     log_alpha, alpha, target_entropy = temperature
@@ -474,7 +445,11 @@ def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature
     # one-hot action drawn with those probabilities, so a policy equal to the behaviour policy gives 0 for
     # both (the variance of the probabilities themselves is not comparable with that of one-hot actions).
     n_actions = probs.shape[-1]
-    rows = probs.detach() if buffer_x is None else torch.cat([probs.detach(), F.one_hot(buffer_x.actions, n_actions).to(probs.dtype)])
+    rows = (
+        probs.detach()
+        if buffer_x is None
+        else torch.cat([probs.detach(), F.one_hot(buffer_x.actions, n_actions).to(probs.dtype)])
+    )
     m_c, m_b = rows.mean(0), F.one_hot(data.actions, n_actions).to(probs.dtype).mean(0)
     metrics |= {
         "losses/actor_loss": actor_loss.detach(),
@@ -499,7 +474,10 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
     without a graph break). backend: torch.compile's (the tests compile with lighter ones)."""
     critic_grads, actor_grads = critic_gradients, actor_gradients
     if args.compile:
-        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+        critic_grads, actor_grads = (
+            compile_gradients(critic_gradients, backend),
+            compile_gradients(actor_gradients, backend),
+        )
 
     def update_critic(data: Batch) -> dict[str, torch.Tensor]:
         optimizers.qf.zero_grad(set_to_none=True)
@@ -614,12 +592,13 @@ def main(args: Args) -> dict:
     run = Run(args, check_args, inert_flags, package_versions)  # the run block: --resume, checks, seeding
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
-    env = make_env(args.env_id, args.seed, True, args.max_episode_frames)
+    frames = args.max_episode_frames
+    env = make_env(args.env_id, args.seed, True, frames)
     # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
-    eval_env = make_env(args.env_id, args.seed + 10_000, False, args.max_episode_frames, run.video_dir, args.eval_episodes)
+    eval_env = make_env(args.env_id, args.seed + 10_000, False, frames, run.video_dir, args.eval_episodes)
     eval_env.reset(seed=args.seed + 10_000)
     # the Q-bias estimate's episodes: the learner's (a training env), reseeded at each evaluation
-    bias_env = make_env(args.env_id, args.seed + 20_000, True, args.max_episode_frames)
+    bias_env = make_env(args.env_id, args.seed + 20_000, True, frames)
     obs_shape, n_actions = env.observation_space.shape, int(env.action_space.n)
 
     encoder = Encoder(obs_shape).to(device)
@@ -628,18 +607,21 @@ def main(args: Args) -> dict:
     encoder_target, qf_target = copy.deepcopy(encoder).requires_grad_(False), copy.deepcopy(qf).requires_grad_(False)
     nets = Nets(encoder, actor, qf, encoder_target, qf_target)
     log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
-    temperature = Temperature(log_alpha, log_alpha.detach().exp(), target_entropy=args.target_entropy_ratio * math.log(n_actions))
+    target_entropy = args.target_entropy_ratio * math.log(n_actions)
+    temperature = Temperature(log_alpha, log_alpha.detach().exp(), target_entropy)
     optimizers = Optimizers(
         actor=make_optimizer(actor.parameters(), args, args.policy_lr),
-        qf=make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr),  # the critic loss trains the encoder
+        qf=make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr),  # the encoder learns from it
         alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr) if args.autotune else None,
     )
-    storage = buffer_device(args.buffer_size * math.prod(obs_shape[1:]), device)  # the buffer on the GPU when it fits there
+    storage = buffer_device(args.buffer_size * math.prod(obs_shape[1:]), device)  # the GPU when the frames fit
     rb = ReplayBuffer(args.buffer_size, obs_shape[1:], args.n_step, args.gamma, device, storage)
     update_critic, update_actor = update_steps(nets, optimizers, temperature, args)  # eager, or --compile
 
-    saved = dict(nets._asdict()) | {"q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}  # what a checkpoint holds
-    saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha} | ({"alpha_optimizer": optimizers.alpha} if args.autotune else {})
+    # what a checkpoint holds
+    saved = dict(nets._asdict()) | {"q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}
+    saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha}
+    saved |= {"alpha_optimizer": optimizers.alpha} if args.autotune else {}
     saved |= {"buffer": rb}
     run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
     if run.resumed:
@@ -650,8 +632,8 @@ def main(args: Args) -> dict:
 
     def evaluation() -> dict[str, float]:
         result = evaluate(encoder, actor, eval_env, args.eval_episodes, device, run.stop)
-        alpha = temperature.alpha.item()
-        return result | estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha, run.summary["steps"], args, device, run.stop)
+        alpha, step = temperature.alpha.item(), run.summary["steps"]
+        return result | estimate_soft_q_bias(encoder, actor, qf, bias_env, alpha, step, args, device, run.stop)
 
     with run.start(saved, env_generators(env, eval_env)):
         run.progress.write(rb.describe())
@@ -666,9 +648,8 @@ def main(args: Args) -> dict:
                 set_mode(actor, "E")
                 with torch.no_grad():
                     logits = actor(encoder(torch.as_tensor(obs, device=device)[None]))[0]
-                    action_t = torch.distributions.Categorical(logits=logits).sample()
+                    action = int(torch.distributions.Categorical(logits=logits).sample().item())
                     entropy = policy(logits)[2]
-                action = int(action_t.item())
 
             next_obs, reward, terminated, truncated, info = env.step(action)
             if "episode" in info:
@@ -683,7 +664,8 @@ def main(args: Args) -> dict:
                 obs = next_obs
 
             # ALGO LOGIC: training (a gradient step every --update-frequency steps, the first at --learning-starts)
-            if global_step >= args.learning_starts and (global_step - args.learning_starts) % args.update_frequency == 0:
+            since = global_step - args.learning_starts
+            if since >= 0 and since % args.update_frequency == 0:
                 data = rb.sample(args.batch_size)
                 run.metrics |= update_critic(data)
                 buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
@@ -705,6 +687,50 @@ def main(args: Args) -> dict:
     for e in (env, eval_env, bias_env):
         e.close()
     return run.summary
+
+
+class EpisodicLife(gym.Wrapper):
+    """DQN's episodic life, for training only: a lost life ends the learner's episode (a termination), and
+    reset() then goes on with the same game by one no-op step instead of restarting it."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.lives, self.game_over = 0, True
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.game_over = terminated or truncated
+        life_lost = 0 < info["lives"] < self.lives
+        self.lives = info["lives"]
+        return obs, reward, terminated or life_lost, truncated, info
+
+    def reset(self, **kwargs):
+        if self.game_over:
+            obs, info = self.env.reset(**kwargs)
+        else:
+            obs, _, terminated, truncated, info = self.env.step(0)  # action 0 is NOOP in every ALE game
+            if terminated or truncated:
+                obs, info = self.env.reset(**kwargs)
+        self.lives, self.game_over = info["lives"], False
+        return obs, info
+
+
+class FireReset(gym.Wrapper):
+    """Press FIRE after every reset, as both references do (the SD-SAC authors' FireResetEnv, CleanRL's via
+    SB3): Breakout and games like it stand still until FIRE is pressed, and a greedy policy that never picks
+    FIRE would stall a whole evaluation game until ALE's frame cap. Wrapping EpisodicLife, it follows every
+    lost life in training; in evaluation a game's start (as theirs). Only games with FIRE get it."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.fire = env.unwrapped.get_action_meanings().index("FIRE")
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        obs, _, terminated, truncated, info = self.env.step(self.fire)
+        if terminated or truncated:  # FIRE itself ended the episode (a lost life): begin the next one
+            obs, info = self.env.reset()
+        return obs, info
 
 
 GPU_BUFFER_SHARE = 0.5  # the replay buffer's frames go on the GPU when they take at most this share of its free memory
@@ -746,11 +772,18 @@ class ReplayBuffer:
     memory to a GPU, the frames are gathered into pinned memory and every copy is non-blocking.
     """
 
-    TENSORS = ("frames", "first", "actions", "rewards", "terminations", "ends", "entropies")  # what a checkpoint saves (and trans_slot)
+    # what a checkpoint saves (and trans_slot)
+    TENSORS = ("frames", "first", "actions", "rewards", "terminations", "ends", "entropies")
     COUNTERS = ("written", "episode_first", "transitions", "lo", "hi")
 
     def __init__(
-        self, size: int, frame_shape: tuple[int, ...], n_step: int, gamma: float, device: torch.device, storage: torch.device | None = None
+        self,
+        size: int,
+        frame_shape: tuple[int, ...],
+        n_step: int,
+        gamma: float,
+        device: torch.device,
+        storage: torch.device | None = None,
     ):
         self.size, self.n_step, self.device = size, n_step, device
         self.storage = storage = device if storage is None else storage
@@ -759,7 +792,8 @@ class ReplayBuffer:
         self.actions = torch.zeros(size, dtype=torch.int64, device=storage)
         self.rewards = torch.zeros(size, device=storage)
         self.terminations = torch.zeros(size, device=storage)
-        self.ends = torch.zeros(size, device=storage)  # 1 where the transition ends its episode (termination or truncation)
+        # 1 where the transition ends its episode (termination or truncation)
+        self.ends = torch.zeros(size, device=storage)
         self.entropies = torch.zeros(size, device=storage)
         self.trans_slot_host = np.zeros(size, dtype=np.int64)  # absolute slot of transition k, at k % size
         self.discount_powers = gamma ** torch.arange(n_step + 1, device=storage, dtype=torch.get_default_dtype())
@@ -775,7 +809,8 @@ class ReplayBuffer:
         """The console's line on the buffer: its size, where it lives, and what frame stacks would take."""
         per_slot, stacks = self.nbytes / self.size, 2 * FRAME_STACK * self.frames[0].numel()
         return (
-            f"replay buffer: {self.size} slots x {per_slot:.0f} bytes per stored transition = {self.nbytes / 2**20:.0f} MiB"
+            f"replay buffer: {self.size} slots x {per_slot:.0f} bytes "
+            f"per stored transition = {self.nbytes / 2**20:.0f} MiB"
             f" on {self.storage} (each frame stored once as uint8; obs and next_obs stacks would take {stacks} bytes)"
         )
 
@@ -793,9 +828,14 @@ class ReplayBuffer:
 
     def _advance(self) -> None:
         """A transition is sampleable once its stack's oldest frame is live and its n-step window written."""
-        while self.lo < self.transitions and self.trans_slot_host[self.lo % self.size] < self.written - self.size + FRAME_STACK - 1:
+        while (
+            self.lo < self.transitions
+            and self.trans_slot_host[self.lo % self.size] < self.written - self.size + FRAME_STACK - 1
+        ):
             self.lo += 1
-        while self.hi < self.transitions and self.trans_slot_host[self.hi % self.size] <= self.written - 1 - self.n_step:
+        while (
+            self.hi < self.transitions and self.trans_slot_host[self.hi % self.size] <= self.written - 1 - self.n_step
+        ):
             self.hi += 1
         self.hi = max(self.hi, self.lo)
 
@@ -804,7 +844,15 @@ class ReplayBuffer:
         self.episode_first = self.written
         self._write_frame(frame)
 
-    def add(self, action: int, reward: float, terminated: bool, ended: bool, entropy: torch.Tensor | float, next_frame: np.ndarray) -> None:
+    def add(
+        self,
+        action: int,
+        reward: float,
+        terminated: bool,
+        ended: bool,
+        entropy: torch.Tensor | float,
+        next_frame: np.ndarray,
+    ) -> None:
         """The transition from the last written observation, and the next observation's newest frame.
         `ended` is termination or truncation; a truncated step bootstraps from `next_frame`."""
         i = self.written - 1
@@ -824,7 +872,9 @@ class ReplayBuffer:
         offsets = torch.arange(FRAME_STACK - 1, -1, -1, device=self.storage)
         idx = torch.maximum(slots[:, None] - offsets, self.first[slots % self.size][:, None]) % self.size
         pinned = self.storage.type == "cpu" and self.device.type == "cuda"  # a host gather bound for a GPU
-        out = torch.empty((idx.numel(), *self.frames.shape[1:]), dtype=torch.uint8, device=self.storage, pin_memory=pinned)
+        out = torch.empty(
+            (idx.numel(), *self.frames.shape[1:]), dtype=torch.uint8, device=self.storage, pin_memory=pinned
+        )
         torch.index_select(self.frames, 0, idx.view(-1), out=out)
         return out.to(self.device, non_blocking=True).view(*idx.shape, *self.frames.shape[1:])
 
@@ -853,7 +903,9 @@ class ReplayBuffer:
     def state_dict(self) -> dict:
         """The written slots only."""
         n = min(self.written, self.size)
-        tensors = {k: filled_part(getattr(self, k), n) for k in self.TENSORS} | {"trans_slot": filled_part(self.trans_slot_host, n)}
+        tensors = {k: filled_part(getattr(self, k), n) for k in self.TENSORS} | {
+            "trans_slot": filled_part(self.trans_slot_host, n)
+        }
         return {k: getattr(self, k) for k in self.COUNTERS} | tensors
 
     def load_state_dict(self, state: dict) -> None:
@@ -881,14 +933,17 @@ def check_args(args: Args) -> None:
     if args.actor_modes not in ActorModes.__args__:
         raise ConfigError(f"--actor-modes must be one of {', '.join(ActorModes.__args__)}, got {args.actor_modes!r}.")
     if args.critic_modes not in CriticModes.__args__:
-        raise ConfigError(f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}.")
+        raise ConfigError(
+            f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}."
+        )
     for flag, kind in (("--actor-norm", args.actor_norm), ("--critic-norm", args.critic_norm)):
         if kind not in NormKind.__args__:
             raise ConfigError(f"{flag} must be one of {', '.join(NormKind.__args__)}, got {kind!r}.")
     batch_norms = {"bn", "brn"} & {args.actor_norm, args.critic_norm}
     if args.batch_size < 2 and batch_norms:
         raise ConfigError(
-            f"--batch-size {args.batch_size} is too small for {'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
+            f"--batch-size {args.batch_size} is too small for "
+            f"{'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
         )
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be positive, got {args.batch_size}.")
@@ -897,15 +952,18 @@ def check_args(args: Args) -> None:
     if args.critic_i_mix_ratio > 0:
         if args.critic_modes[0] != "T" or args.critic_norm not in ("bn", "brn"):
             raise ConfigError(
-                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn and Critic-I in T mode (--critic-modes T..)."
+                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn "
+                "and Critic-I in T mode (--critic-modes T..)."
             )
         if args.batch_size // args.critic_i_mix_ratio < 1:
             raise ConfigError(
-                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of at most --batch-size {args.batch_size}."
+                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of "
+                f"at most --batch-size {args.batch_size}."
             )
     if args.learning_starts >= args.total_timesteps:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps}, or no update would ever run."
+            f"--learning-starts {args.learning_starts} must be below "
+            f"--total-timesteps {args.total_timesteps}, or no update would ever run."
         )
     for flag, value in (
         ("--eval-freq", args.eval_freq),
@@ -918,7 +976,9 @@ def check_args(args: Args) -> None:
         if value < 1:
             raise ConfigError(f"{flag} must be positive, got {value}.")
     if args.checkpoint_freq < 0:
-        raise ConfigError(f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}.")
+        raise ConfigError(
+            f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}."
+        )
     for flag, value, interval in (
         ("--seed", args.seed, "[0, inf)"),
         ("--learning-starts", args.learning_starts, "[0, inf)"),
@@ -965,31 +1025,42 @@ def check_args(args: Args) -> None:
         given = changed_flags(args, names) if off and args.resume is None else []
         if given:
             raise ConfigError(f"{why}, so {' and '.join(given)} would do nothing: {fix}.")
-    for flag, width in [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]:
+    widths = [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]
+    for flag, width in widths:
         if width < 1:
             raise ConfigError(f"{flag} widths must be positive, got {width}.")
     if args.learning_starts < args.n_step:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} must be at least --n-step {args.n_step}, so that a complete n-step window exists at the first update."
+            f"--learning-starts {args.learning_starts} must be at least --n-step {args.n_step}, so that a complete "
+            "n-step window exists at the first update."
         )
     if args.buffer_size < args.n_step + FRAME_STACK + 2:
         raise ConfigError(
-            f"--buffer-size {args.buffer_size} cannot hold a {FRAME_STACK}-frame stack and an {args.n_step}-step window; use at least {args.n_step + FRAME_STACK + 2}."
+            f"--buffer-size {args.buffer_size} cannot hold a {FRAME_STACK}-frame stack and an {args.n_step}-step "
+            f"window; use at least {args.n_step + FRAME_STACK + 2}."
         )
     if args.env_id not in gym.registry:
-        raise ConfigError(f"unknown --env-id {args.env_id!r}; Atari ids look like ALE/Pong-v5, ALE/Alien-v5 or ALE/Freeway-v5.")
+        raise ConfigError(
+            f"unknown --env-id {args.env_id!r}; Atari ids look like ALE/Pong-v5, ALE/Alien-v5 or ALE/Freeway-v5."
+        )
     if gym.spec(args.env_id).entry_point != "ale_py.env:AtariEnv":
         probe = gym.make(args.env_id)
         space = probe.action_space
         probe.close()
         if isinstance(space, gym.spaces.Box):
             raise ConfigError(
-                f"{args.env_id} has a continuous (Box) action space; this script needs an Atari game with discrete actions (sac_mabn.py handles continuous ones)."
+                f"{args.env_id} has a continuous (Box) action space; this script needs an Atari game with discrete "
+                "actions (sac_mabn.py handles continuous ones)."
             )
-        raise ConfigError(f"{args.env_id} is not an Atari (ale-py) environment; this script needs pixel observations, e.g. ALE/Pong-v5.")
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        raise ConfigError(
+            f"{args.env_id} is not an Atari (ale-py) environment; "
+            "this script needs pixel observations, e.g. ALE/Pong-v5."
+        )
+    # Actor-I and Actor-II are the only T passes of the actor
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):
         print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass "
+            "normalizes with their initial values.",
             file=sys.stderr,
         )
 
@@ -1075,8 +1146,9 @@ class MemberBatchNorm(nn.BatchNorm1d):
 
 
 def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor | None, eps: float):
-    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a group norm
-    with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached, [members * features]."""
+    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a
+    group norm with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached,
+    [members * features]."""
     c, n = x.shape[0] * x.shape[1], x.shape[2]
     if torch.compiler.is_compiling():  # the same math as plain ops, which inductor fuses; its group norm runs slower
         var, mean = torch.var_mean(x.reshape(c, n), dim=1, unbiased=False, keepdim=True)
@@ -1101,7 +1173,14 @@ class BatchRenorm(MemberBatchNorm):
     """
 
     def __init__(
-        self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float, counts_forwards: bool = True
+        self,
+        features: int,
+        momentum: float,
+        eps: float,
+        warmup_steps: int,
+        rmax: float,
+        dmax: float,
+        counts_forwards: bool = True,
     ):
         super().__init__(features, eps=eps, momentum=momentum)
         self.warmup_steps, self.rmax, self.dmax, self.counts_forwards = warmup_steps, rmax, dmax, counts_forwards
@@ -1175,7 +1254,9 @@ def make_norm(cfg: NormConfig, members: int, features: int) -> nn.Module:
         momentum = 0.01 if cfg.momentum is None else cfg.momentum
         eps = 1e-3 if cfg.eps is None else cfg.eps
         counts_forwards = cfg.brn_count == "forwards"
-        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards)
+        return BatchRenorm(
+            members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards
+        )
     if cfg.kind == "ln":
         return MemberLayerNorm(members, features)
     return nn.Identity()
@@ -1259,9 +1340,12 @@ class PassTrace:
 
     def __enter__(self) -> "PassTrace":
         self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
-        for name, net in self.nets.items():
-            layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)] if self.use_hooks else []
-            self.hooks += [layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)]
+        batch_norms = nn.modules.batchnorm._BatchNorm
+        for name, net in self.nets.items() if self.use_hooks else ():
+            layers = [m for m in net.modules() if isinstance(m, batch_norms)]
+            self.hooks += [
+                layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)
+            ]
         return self
 
     def recorder(self, name: str, net: nn.Module, index: int):
@@ -1368,17 +1452,21 @@ def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
 SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
 
 
-def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
-    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
-    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
-    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
-    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+def soft_returns(
+    rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False
+) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to the
+    episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds it
+    at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
     Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
-    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
-    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias curve),
+    G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more
+    than the soft target y = r + gamma (Q' - alpha log pi') holds."""
     if same_step:
-        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
+        return discounted_returns(
+            list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma
+        )
     extra = np.zeros(len(rewards))
     for t in reversed(range(len(rewards) - n)):
         extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
@@ -1467,7 +1555,15 @@ class Progress:
     the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
     ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
 
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
+    def __init__(
+        self,
+        total: int,
+        start: int = 0,
+        unit: str = "step",
+        every_s: float = 60.0,
+        stream=None,
+        window_s: float = 120.0,
+    ):
         self.stream = stream or sys.stdout
         self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
         self.every_s = 0.5 if self.tty else every_s
@@ -1502,7 +1598,8 @@ class Progress:
         else:
             eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
         return (
-            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  {sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
+            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  "
+            f"{sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
         )
 
     def write(self, text: str, end: str = "\n") -> None:
@@ -1548,7 +1645,10 @@ def read_checkpoint(path: str) -> dict:
     if os.path.isdir(path):
         found = checkpoint_files(os.path.join(path, "checkpoints"))
         if not found:
-            raise ConfigError(f"--resume {path}: the run directory holds no checkpoints/step_*.pt (was it run with --checkpoint-freq 0?).")
+            raise ConfigError(
+                f"--resume {path}: the run directory holds no "
+                "checkpoints/step_*.pt (was it run with --checkpoint-freq 0?)."
+            )
         path = found[-1]
     if not os.path.isfile(path):
         raise ConfigError(f"--resume {path}: no such checkpoint file or run directory.")
@@ -1563,7 +1663,8 @@ def read_checkpoint(path: str) -> dict:
     if ckpt["format"] != CHECKPOINT_FORMAT:
         relation = "newer" if ckpt["format"] > CHECKPOINT_FORMAT else "older"
         raise ConfigError(
-            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume it with the script version that wrote it."
+            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume "
+            "it with the script version that wrote it."
         )
     if ckpt["script"] != os.path.basename(__file__):
         raise ConfigError(f"checkpoint {path} was written by {ckpt['script']}, not {os.path.basename(__file__)}.")
@@ -1582,7 +1683,8 @@ def resume_args(args: "Args") -> "tuple[Args, dict | None]":
     refused = sorted(f"--{k.replace('_', '-')}" for k in changed if k not in RESUMABLE_FLAGS)
     if refused:
         raise ConfigError(
-            f"cannot resume {ckpt['path']} with {', '.join(refused)} changed: that would change the run (on resume only "
+            f"cannot resume {ckpt['path']} with {', '.join(refused)} "
+            "changed: that would change the run (on resume only "
             f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_FLAGS)} may differ)."
         )
     merged = {k: saved.get(k, v) for k, v in given.items()} | changed | {"resume": ckpt["path"]}
@@ -1609,7 +1711,8 @@ def rng_state(generators: dict) -> dict:
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
         "generators": {
-            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state for name, g in generators.items()
+            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state
+            for name, g in generators.items()
         },
     }
 
@@ -1749,12 +1852,21 @@ class Run:
         # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
         self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
         if not self.ckpt:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+            self.writer.add_text(
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            )
         self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
         self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
-        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
+        self.summary = {
+            "status": "running",
+            "steps": 0,
+            "updates": 0,
+            "final_eval_return": None,
+            "best_eval_return": None,
+        }
         self.metrics: dict = {}  # the latest value of each loss and diagnostic: main updates it, checkpoints save it
-        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.counters: dict[str, int] = {}
         self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
 
     def resume(self, saved: dict, generators: dict) -> None:
@@ -1803,7 +1915,9 @@ class Run:
                 self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
                 self.progress.restart(step * every)
                 self.progress.warmup_until = None
-                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+                self.progress.write(
+                    f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here"
+                )
             self.summary["steps"], self.in_step = (step + 1) * every, True
             yield step
             self.in_step = False
@@ -1883,7 +1997,12 @@ class Run:
     def checkpoint(self) -> str:
         saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
         clock = clock_state(self.start_time, self.update_start, self.eval_time)
-        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        loop = {
+            "summary": self.summary,
+            "metrics": self.metrics,
+            "clock": clock,
+            "eval_due": self.eval_pending,
+        } | self.counters
         return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
 
     def __exit__(self, kind, error, traceback) -> bool:
