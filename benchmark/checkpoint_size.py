@@ -68,7 +68,9 @@ def drqv2_objects():
     env = m.PixelEnv(args.env_id, 1, args.frame_stack, args.action_repeat)
     eval_env = m.PixelEnv(args.env_id, 2, args.frame_stack, args.action_repeat)
     nets = m.make_nets(env.obs_shape, env.act_dim, args, torch.device("cpu"))
-    opts = m.Optimizers(*(m.make_optimizer(getattr(nets, name).parameters(), args, 1e-4) for name in m.Optimizers._fields))
+    opts = m.Optimizers(
+        *(m.make_optimizer(getattr(nets, name).parameters(), args, 1e-4) for name in m.Optimizers._fields)
+    )
     populate_adam(*opts)
     rb = m.FrameReplayBuffer(args.buffer_size, (3, 84, 84), env.act_dim, args.frame_stack, args.n_step, args.gamma, 1)
     rng = np.random.default_rng(0)
@@ -94,7 +96,8 @@ def main() -> None:
         read_s = time.perf_counter() - t
         params = sum(p.numel() for o in objects.values() if isinstance(o, torch.nn.Module) for p in o.parameters())
         print(f"{label}, {N} stored transitions, {params} network parameters")
-        print(f"checkpoint {os.path.getsize(path) / 2**20:.1f} MiB; write {', '.join(f'{x:.2f}' for x in times)} s; read {read_s:.2f} s")
+        writes = ", ".join(f"{x:.2f}" for x in times)
+        print(f"checkpoint {os.path.getsize(path) / 2**20:.1f} MiB; write {writes} s; read {read_s:.2f} s")
     finally:
         shutil.rmtree(out)
 

@@ -47,7 +47,9 @@ def condition(x: torch.Tensor) -> float:
 
 
 @torch.no_grad()
-def check_batch(ddpg, args, actor_target, qf_target, obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tensor) -> dict:
+def check_batch(
+    ddpg, args, actor_target, qf_target, obs: torch.Tensor, next_obs: torch.Tensor, actions: torch.Tensor
+) -> dict:
     """One batch's figures: Actor-II in the run's letter, Critic-III in T and in E. A T pass moves the running
     statistics, so each pass restores them after itself."""
 
@@ -74,7 +76,9 @@ def check_batch(ddpg, args, actor_target, qf_target, obs: torch.Tensor, next_obs
     # the first layer's units before the norm: their std over Critic-III's batch over that over Critic-II's
     first = qf_target.net.net[0]
     ratio = first(x3.T.unsqueeze(0)).std(-1) / first(x2.T.unsqueeze(0)).std(-1)
-    out["unit std III/II p5"], out["unit std III/II median"] = (float(v) for v in ratio.flatten().quantile(torch.tensor([0.05, 0.5])))
+    out["unit std III/II p5"], out["unit std III/II median"] = (
+        float(v) for v in ratio.flatten().quantile(torch.tensor([0.05, 0.5]))
+    )
     return out
 
 
@@ -95,7 +99,9 @@ def check_run(ddpg, checkpoint: Path, batches: int, seed: int = 0) -> dict:
             idx = torch.randint(n, (args.batch_size,), generator=g)
             obs, next_obs, actions = (torch.as_tensor(buffer[k][idx]).float() for k in ("obs", "next_obs", "actions"))
             rows.append(check_batch(ddpg, args, actor_target, qf_target, obs, next_obs, actions))
-    return {"critic_modes": args.critic_modes, "steps": state["step"]} | {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    return {"critic_modes": args.critic_modes, "steps": state["step"]} | {
+        k: float(np.mean([r[k] for r in rows])) for k in rows[0]
+    }
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -151,9 +151,14 @@ def main(bench: Args) -> list[dict]:
     elif len(bench.updates) == 1:
         bench.updates *= len(bench.widths)
     if len(bench.updates) != len(bench.widths):
-        sys.exit(f"error: --updates needs one number per width ({len(bench.widths)}) or one for all, got {len(bench.updates)}.")
+        sys.exit(
+            "error: --updates needs one number per width "
+            f"({len(bench.widths)}) or one for all, got {len(bench.updates)}."
+        )
     if min(bench.updates) < 2 * bench.log_every:
-        sys.exit(f"error: each --updates must be at least 2 * --log-every ({2 * bench.log_every}): the rate spans two logs.")
+        sys.exit(
+            f"error: each --updates must be at least 2 * --log-every ({2 * bench.log_every}): the rate spans two logs."
+        )
     if bench.threads is not None:
         torch.set_num_threads(bench.threads)
     cq, marks = load_crossq(), load_speed().Marks()
@@ -199,15 +204,18 @@ def main(bench: Args) -> list[dict]:
         finally:
             os.chdir(cwd)
     print(
-        f"threads {torch.get_num_threads()}, OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY', 'unset')}, {bench.repeats} rounds (medians)"
+        f"threads {torch.get_num_threads()}, OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
+        f"{bench.repeats} rounds (medians)"
     )
     header = f"{'width':>6} {'updates':>8} {'steps/s':>9} {'GFLOP/step':>11} {'GFLOP/s':>9} {'mm GFLOP/s':>11} {'ratio':>6} {'CPU-time ratio':>15}  load 1-min"
     print(header)
     for r in results:
         load = " ".join(f"{a:.1f}/{b:.1f}" for a, b in r["load_avg_1min_before_after"])
         print(
-            f"{r['critic_width']:>6} {r['updates']:>8} {r['update_sps']:>9.2f} {r['gflop_per_step']:>11.2f} {r['achieved_gflops']:>9.1f} "
-            f"{r['matmul_2048_gflops']:>11.1f} {r['ratio_to_matmul']:>6.2f} {r['ratio_to_matmul_cpu_time']:>15.2f}  {load}"
+            f"{r['critic_width']:>6} {r['updates']:>8} {r['update_sps']:>9.2f} "
+            f"{r['gflop_per_step']:>11.2f} {r['achieved_gflops']:>9.1f} "
+            f"{r['matmul_2048_gflops']:>11.1f} {r['ratio_to_matmul']:>6.2f} "
+            f"{r['ratio_to_matmul_cpu_time']:>15.2f}  {load}"
         )
     if bench.out:
         Path(bench.out).write_text(json.dumps(results, indent=2))

@@ -51,7 +51,9 @@ def main(opt: Options) -> None:
     if opt.threads:
         torch.set_num_threads(opt.threads)
     device = torch.device("cuda" if torch.cuda.is_available() and opt.cuda else "cpu")
-    args = drq.Args(env_id=opt.env_id, batch_size=opt.batch_size, actor_hidden=(opt.hidden,) * 2, critic_hidden=(opt.hidden,) * 2)
+    args = drq.Args(
+        env_id=opt.env_id, batch_size=opt.batch_size, actor_hidden=(opt.hidden,) * 2, critic_hidden=(opt.hidden,) * 2
+    )
     drq.check_args(args)
     env = drq.PixelEnv(args.env_id, args.seed, args.frame_stack, args.action_repeat)
     nets = drq.make_nets(env.obs_shape, env.act_dim, args, device)
@@ -62,7 +64,9 @@ def main(opt: Options) -> None:
     )
     update_critic, update_actor = drq.update_steps(nets, optimizers, args)
     steps = opt.seed_steps + opt.updates * args.update_every_steps
-    rb = drq.FrameReplayBuffer(steps + steps // 100 + 4, (3, 84, 84), env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed)
+    rb = drq.FrameReplayBuffer(
+        steps + steps // 100 + 4, (3, 84, 84), env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed
+    )
 
     # rendering is timed by wrapping the env's frame grab; physics is the rest of env.step
     timers = dict.fromkeys(
@@ -104,8 +108,10 @@ def main(opt: Options) -> None:
     seed_time = time.perf_counter() - t_seed
     seed_render, seed_physics = timers["render"], timers["physics"]
     print(
-        f"seed phase: {opt.seed_steps * args.action_repeat} frames in {seed_time:.1f} s = {opt.seed_steps * args.action_repeat / seed_time:.0f} frames/s "
-        f"(render {1e3 * seed_render / opt.seed_steps:.1f} ms and physics {1e3 * seed_physics / opt.seed_steps:.1f} ms per agent step)"
+        f"seed phase: {opt.seed_steps * args.action_repeat} frames in {seed_time:.1f} s = "
+        f"{opt.seed_steps * args.action_repeat / seed_time:.0f} frames/s "
+        f"(render {1e3 * seed_render / opt.seed_steps:.1f} ms and physics "
+        f"{1e3 * seed_physics / opt.seed_steps:.1f} ms per agent step)"
     )
     for k in timers:
         timers[k] = 0.0
@@ -142,7 +148,8 @@ def main(opt: Options) -> None:
     phase = time.perf_counter() - t_phase
     frames = opt.updates * args.update_every_steps * args.action_repeat
     print(
-        f"update phase on {device} ({torch.get_num_threads()} threads): {frames} frames, {opt.updates} updates of batch {args.batch_size} "
+        f"update phase on {device} ({torch.get_num_threads()} threads): "
+        f"{frames} frames, {opt.updates} updates of batch {args.batch_size} "
         f"in {phase:.1f} s = {frames / phase:.2f} frames/s, {opt.updates / phase:.2f} updates/s"
     )
     for name, seconds in timers.items():
@@ -150,7 +157,8 @@ def main(opt: Options) -> None:
     other = phase - sum(timers.values())
     print(f"  {'other':36s} {other:8.2f} s  {100 * other / phase:5.1f} %")
 
-    frame_bytes = 3 * 84 * 84  # the ring never wrapped: slot i holds frame i, and each non-first frame is one transition
+    # the ring never wrapped: slot i holds frame i, and each non-first frame is one transition
+    frame_bytes = 3 * 84 * 84
     transitions = int((rb.episode_start[: rb.written] != np.arange(rb.written)).sum())
     used = rb.nbytes / rb.capacity * rb.written
     print(

@@ -46,7 +46,15 @@ def load(name: str):
     return module
 
 
-def make_update(name: str, variant: str, device: torch.device, smoke: bool = False, backend: str = "inductor", dims=HUMANOID, **flags):
+def make_update(
+    name: str,
+    variant: str,
+    device: torch.device,
+    smoke: bool = False,
+    backend: str = "inductor",
+    dims=HUMANOID,
+    **flags,
+):
     """(update(step, data) -> metrics, batch(generator) -> a random batch on the device) for one script and one variant
     ("eager", "compiled", "graphed"), wired as the script's main wires them; dims: the MLP scripts' observation and
     action sizes; flags: Args fields."""
@@ -60,30 +68,41 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
     else:
         tiny |= {"critic_hidden": (8,)}
     extra = {"cudagraphs": graphed} if name in MLP else {}
-    if name == "crossq":  # BatchRenorm past its warm-up, as for most of a run (and so that --cudagraphs records at once)
+    # BatchRenorm past its warm-up, as for most of a run (and so that --cudagraphs records at once)
+    if name == "crossq":
         extra["brn_warmup_steps"] = 0
     args = m.Args(compile=compiled, **extra | (tiny if smoke else {}) | flags)
     capturable = graphed and torch.cuda.is_available()
     b = args.batch_size
     if name in MLP:
         obs_dim, act_dim = (3, 2) if smoke else dims
-        spaces = SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (obs_dim,)), action_space=gym.spaces.Box(-1, 1, (act_dim,)))
+        spaces = SimpleNamespace(
+            observation_space=gym.spaces.Box(-1, 1, (obs_dim,)), action_space=gym.spaces.Box(-1, 1, (act_dim,))
+        )
 
         def batch(g):
             u = lambda *shape: torch.rand(*shape, generator=g, device=device)  # noqa: E731
-            return m.Batch(u(b, obs_dim) * 2 - 1, u(b, act_dim) * 2 - 1, u(b), u(b, obs_dim) * 2 - 1, (u(b) < 0.01).float())
+            return m.Batch(
+                u(b, obs_dim) * 2 - 1, u(b, act_dim) * 2 - 1, u(b), u(b, obs_dim) * 2 - 1, (u(b) < 0.01).float()
+            )
 
         actor = m.Actor(spaces, args.actor_hidden, m.norm_config(args, args.actor_norm)).to(device)
         if name == "crossq":
             qf = m.TwinCritic(spaces, args.critic_width, m.norm_config(args, args.critic_norm)).to(device)
         else:
-            qf = (m.Critic if name == "ddpg" else m.TwinCritic)(spaces, args.critic_hidden, m.norm_config(args, args.critic_norm)).to(
-                device
-            )
+            qf = (m.Critic if name == "ddpg" else m.TwinCritic)(
+                spaces, args.critic_hidden, m.norm_config(args, args.critic_norm)
+            ).to(device)
         q_lr, policy_lr = (args.learning_rate, args.learning_rate) if name == "ddpg" else (args.q_lr, args.policy_lr)
-        q_opt, actor_opt = m.make_optimizer(qf.parameters(), args, q_lr), m.make_optimizer(actor.parameters(), args, policy_lr)
+        q_opt, actor_opt = (
+            m.make_optimizer(qf.parameters(), args, q_lr),
+            m.make_optimizer(actor.parameters(), args, policy_lr),
+        )
         if name == "ddpg":  # update_steps makes the eager / --compile / --cudagraphs choice (in every MLP script)
-            actor_target, qf_target = m.copy.deepcopy(actor).requires_grad_(False), m.copy.deepcopy(qf).requires_grad_(False)
+            actor_target, qf_target = (
+                m.copy.deepcopy(actor).requires_grad_(False),
+                m.copy.deepcopy(qf).requires_grad_(False),
+            )
             nets = m.Nets(actor, actor_target, qf, qf_target)
             critic_step, actor_step = m.update_steps(nets, m.Optimizers(actor_opt, q_opt), args, backend)
         else:
@@ -95,13 +114,16 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
 
             nets = m.Nets(actor, qf, qf_target) if name == "sac" else m.Nets(actor, qf)
             optimizers = m.Optimizers(actor_opt, q_opt, alpha_opt)
-            critic_step, actor_step = m.update_steps(nets, optimizers, m.Temperature(log_alpha, alpha, target_entropy), args, backend)
+            critic_step, actor_step = m.update_steps(
+                nets, optimizers, m.Temperature(log_alpha, alpha, target_entropy), args, backend
+            )
         delay = args.policy_delay if name == "crossq" else args.policy_frequency
 
         def update(step, data):
             metrics = critic_step(data)
             if step % delay == 0:
-                for _ in range(delay if name == "sac" else 1):  # SAC updates its actor delay times, DDPG and CrossQ once
+                # SAC updates its actor delay times, DDPG and CrossQ once
+                for _ in range(delay if name == "sac" else 1):
                     metrics |= actor_step(data, None)
             if name == "ddpg" and step % delay == 0:
                 m.update_target(actor, actor_target, args.tau, args.target_norm_stats)
@@ -139,14 +161,18 @@ def make_update(name: str, variant: str, device: torch.device, smoke: bool = Fal
     encoder = m.Encoder(obs_shape).to(device)
     actor = m.Actor(encoder.out_dim, n_actions, args.actor_hidden, m.norm_config(args, args.actor_norm)).to(device)
     qf = m.TwinCritic(encoder.out_dim, n_actions, args.critic_hidden, m.norm_config(args, args.critic_norm)).to(device)
-    encoder_target, qf_target = m.copy.deepcopy(encoder).requires_grad_(False), m.copy.deepcopy(qf).requires_grad_(False)
+    encoder_target, qf_target = (
+        m.copy.deepcopy(encoder).requires_grad_(False),
+        m.copy.deepcopy(qf).requires_grad_(False),
+    )
     q_opt = m.make_optimizer([*encoder.parameters(), *qf.parameters()], args, args.q_lr)
     actor_opt = m.make_optimizer(actor.parameters(), args, args.policy_lr)
     log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
     alpha_opt = torch.optim.Adam([log_alpha], lr=args.alpha_lr) if args.autotune else None
     temperature = m.Temperature(log_alpha, log_alpha.detach().exp(), args.target_entropy_ratio * math.log(n_actions))
     nets, optimizers = m.Nets(encoder, actor, qf, encoder_target, qf_target), m.Optimizers(actor_opt, q_opt, alpha_opt)
-    critic_step, actor_step = m.update_steps(nets, optimizers, temperature, args, backend)  # eager or --compile, its own choice
+    # eager or --compile, its own choice
+    critic_step, actor_step = m.update_steps(nets, optimizers, temperature, args, backend)
 
     def batch(g):
         frames = lambda: torch.randint(0, 256, (b, *obs_shape), dtype=torch.uint8, generator=g, device=device)  # noqa: E731
@@ -196,18 +222,30 @@ def measure(name: str, variant: str, device: torch.device, opts) -> dict:
     assert all(math.isfinite(v.item()) for v in metrics.values()), f"{name} {variant}: a non-finite loss"
     sps = done / elapsed
     memory = torch.cuda.max_memory_allocated(device) / 2**20 if device.type == "cuda" else float("nan")
-    return {"sps": sps, "memory_mib": memory, "compile_s": max(warm - opts.warmup / sps, 0.0) if variant != "eager" else 0.0}
+    return {
+        "sps": sps,
+        "memory_mib": memory,
+        "compile_s": max(warm - opts.warmup / sps, 0.0) if variant != "eager" else 0.0,
+    }
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scripts", nargs="+", default=list(SCRIPTS), choices=SCRIPTS)
     parser.add_argument("--device", default="cuda", choices=("cuda", "cpu"))
-    parser.add_argument("--seconds", type=float, default=5.0, help="timed seconds per script and variant, after the warm-up")
-    parser.add_argument("--warmup", type=int, default=40, help="updates before the timing (compile and CUDA-graph recording)")
-    parser.add_argument("--smoke", action="store_true", help="tiny networks and batches, backend 'eager' (for the tests on a CPU)")
+    parser.add_argument(
+        "--seconds", type=float, default=5.0, help="timed seconds per script and variant, after the warm-up"
+    )
+    parser.add_argument(
+        "--warmup", type=int, default=40, help="updates before the timing (compile and CUDA-graph recording)"
+    )
+    parser.add_argument(
+        "--smoke", action="store_true", help="tiny networks and batches, backend 'eager' (for the tests on a CPU)"
+    )
     parser.add_argument("--backend", default=None, help="torch.compile backend (default inductor; eager with --smoke)")
-    parser.add_argument("--variants", nargs="+", default=["eager", "compiled", "graphed"], choices=("eager", "compiled", "graphed"))
+    parser.add_argument(
+        "--variants", nargs="+", default=["eager", "compiled", "graphed"], choices=("eager", "compiled", "graphed")
+    )
     opts = parser.parse_args(argv)
     opts.backend = opts.backend or ("eager" if opts.smoke else "inductor")
     if opts.smoke:
@@ -217,7 +255,9 @@ def main(argv=None) -> int:
         return 0
     device = torch.device(opts.device)
     warnings.filterwarnings("ignore")  # tensordict's CPU pass-through warning, gymnasium's, dynamo's
-    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"the CPU ({torch.get_num_threads()} threads)"
+    where = (
+        torch.cuda.get_device_name(device) if device.type == "cuda" else f"the CPU ({torch.get_num_threads()} threads)"
+    )
     rows = []
     for name in opts.scripts:
         for variant in opts.variants:
@@ -227,7 +267,8 @@ def main(argv=None) -> int:
             rows.append((name, variant, measure(name, variant, device, opts)))
             print(f"  {name} {variant}: done", file=sys.stderr, flush=True)
     print(
-        f"\nupdate steps per second on {where}, torch {torch.__version__}, backend {opts.backend}, {opts.seconds:g} s each after {opts.warmup} warm-up updates"
+        f"\nupdate steps per second on {where}, torch {torch.__version__}, backend {opts.backend}, {opts.seconds:g} s "
+        f"each after {opts.warmup} warm-up updates"
     )
     print(f"{'script':<8}{'variant':<10}{'update SPS':>12}{'vs eager':>10}{'peak MiB':>10}{'compile s':>11}")
     eager = {}
@@ -236,7 +277,9 @@ def main(argv=None) -> int:
             print(f"{name:<8}{variant:<10}{'n/a (the script has no --cudagraphs)':>53}")
             continue
         eager.setdefault(name, r["sps"])  # the first variant measured (eager, unless --variants leaves it out)
-        print(f"{name:<8}{variant:<10}{r['sps']:12.1f}{r['sps'] / eager[name]:9.2f}x{r['memory_mib']:10.0f}{r['compile_s']:11.1f}")
+        print(
+            f"{name:<8}{variant:<10}{r['sps']:12.1f}{r['sps'] / eager[name]:9.2f}x{r['memory_mib']:10.0f}{r['compile_s']:11.1f}"
+        )
     return 0
 
 

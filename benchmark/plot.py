@@ -254,7 +254,15 @@ def sweep_figures(runs: list[RunData], out: Path, last: int) -> list[Path]:
                 means = [np.mean(v) if v else np.nan for v in values]
                 stds = [np.std(v) if v else np.nan for v in values]
                 every = [r for x in xs for r in points[x]]
-                ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, color=f"C{i}", label=legend_label(label, every, per_point=True))
+                ax.errorbar(
+                    xs,
+                    means,
+                    yerr=stds,
+                    marker="o",
+                    capsize=3,
+                    color=f"C{i}",
+                    label=legend_label(label, every, per_point=True),
+                )
                 for x, runs_at in zip(xs, (points[x] for x in xs), strict=True):
                     if any(r.diverged for r in runs_at):
                         ax.plot(x, means[xs.index(x)], "x", color=f"C{i}", markersize=10, mew=2)
@@ -304,7 +312,9 @@ def lqr_rows(configs: list[str], groups: list[list[str]] | None) -> list[list[st
     return [configs[i : i + LQR_ROW] for i in range(0, len(configs), LQR_ROW)]
 
 
-def lqr_figures(runs: list[RunData], out: Path, snapshots: list[int] | None, groups: list[list[str]] | None = None) -> list[Path]:
+def lqr_figures(
+    runs: list[RunData], out: Path, snapshots: list[int] | None, groups: list[list[str]] | None = None
+) -> list[Path]:
     """<study>__lqr.png: the curves, a row per group of configurations, each configuration in one color in every row,
     the legend beside its row; <study>__lqr_landscapes.png: a configuration's first seed's landscapes, a row per
     (configuration, snapshot), each map with a labelled colorbar."""
@@ -315,7 +325,11 @@ def lqr_figures(runs: list[RunData], out: Path, snapshots: list[int] | None, gro
         shown = list(dict.fromkeys(c for row in rows for c in row))
         colors = {c: f"C{i}" for i, c in enumerate(shown)}
         fig, axes = plt.subplots(
-            len(rows), len(LQR_CURVES) + 1, figsize=(15, 3.3 * len(rows) + 0.4), squeeze=False, width_ratios=(1, 1, 1, 0.6)
+            len(rows),
+            len(LQR_CURVES) + 1,
+            figsize=(15, 3.3 * len(rows) + 0.4),
+            squeeze=False,
+            width_ratios=(1, 1, 1, 0.6),
         )
         for i, row in enumerate(rows):
             for col, (tag, name, sign) in enumerate(LQR_CURVES):
@@ -331,7 +345,9 @@ def lqr_figures(runs: list[RunData], out: Path, snapshots: list[int] | None, gro
         for config in shown:
             first = configs[config][0]
             files = {int(p.stem.rsplit("_", 1)[1]): p for p in first.path.glob("lqr_landscape_*.npz")}
-            picked = [s for s in snapshots if s in files] if snapshots else sorted({min(files), max(files)}) if files else []
+            picked = (
+                [s for s in snapshots if s in files] if snapshots else sorted({min(files), max(files)}) if files else []
+            )
             landscapes += [(f"{config}, seed {first.seed}, step {s}", np.load(files[s])) for s in picked]
         if landscapes:
             written.append(save(landscape_figure(landscapes), out / f"{study}__lqr_landscapes.png"))
@@ -346,7 +362,9 @@ def landscape_figure(rows: list[tuple[str, dict]]):
         extent = (z["s"].min(), z["s"].max(), z["a"].min(), z["a"].max())
         # each landscape on its own color scale (a critic can be offset from Q* by far more than
         # Q*'s range); the dotted line is its greedy action argmax_a Q(s, a), what the actor climbs to
-        for ax, (key, name) in zip(axes, (("q_train", "critic, T mode"), ("q_eval", "critic, E mode"), ("q_star", "Q*")), strict=False):
+        for ax, (key, name) in zip(
+            axes, (("q_train", "critic, T mode"), ("q_eval", "critic, E mode"), ("q_star", "Q*")), strict=False
+        ):
             im = ax.imshow(z[key].T, origin="lower", extent=extent, aspect="auto", cmap="viridis")
             sub.colorbar(im, ax=ax, label="Q*(s, a)" if key == "q_star" else "Q(s, a)")
             ax.plot(z["policy_s"], z["optimal_a"], "w--", lw=1)
@@ -379,11 +397,20 @@ def maze_figures(runs: list[RunData], out: Path) -> list[Path]:
     for (study,), group in by([r for r in runs if r.env_id == "Maze-v0"], "study").items():
         configs = {c: r for (c,), r in by(group, "config").items()}
         fig, axes = panels(3)
-        colors = {"#": (0.25, 0.25, 0.25), "X": (0.85, 0.25, 0.25), "G": (0.25, 0.7, 0.25), "S": (0.25, 0.4, 0.85), ".": (1, 1, 1)}
+        colors = {
+            "#": (0.25, 0.25, 0.25),
+            "X": (0.85, 0.25, 0.25),
+            "G": (0.25, 0.7, 0.25),
+            "S": (0.25, 0.4, 0.85),
+            ".": (1, 1, 1),
+        }
         layout = maze_layout()
         axes[0, 0].imshow([[colors[c] for c in row] for row in layout], extent=(0, len(layout[0]), 0, len(layout)))
         axes[0, 0].set(title="Maze-v0 (S start, G goal, red death zone)", xticks=[], yticks=[])
-        for ax, tag, name in ((axes[0, 1], EVAL, "eval return"), (axes[0, 2], "diagnostics/coverage", "coverage of free cells")):
+        for ax, tag, name in (
+            (axes[0, 1], EVAL, "eval return"),
+            (axes[0, 2], "diagnostics/coverage", "coverage of free cells"),
+        ):
             plot_curves(ax, configs, tag)
             ax.set(xlabel="step", ylabel=name, title=name)
             ax.legend(fontsize=7)
@@ -400,8 +427,13 @@ def converged(run: RunData, last: int) -> float | None:
 
 def table(runs: list[RunData], last: int) -> str:
     """Markdown: per study and script, rows = envs, columns = configurations."""
-    lines = [f"Converged eval return: per run the mean of its last {last} evaluations, then mean +- std over seeds (population std)."]
-    lines.append("Bold: the best mean of the row. † k/n: k of the n runs diverged (their last evaluations are included).\n")
+    lines = [
+        f"Converged eval return: per run the mean of its last {last} "
+        "evaluations, then mean +- std over seeds (population std)."
+    ]
+    lines.append(
+        "Bold: the best mean of the row. † k/n: k of the n runs diverged (their last evaluations are included).\n"
+    )
     for (study, script), group in by(runs, "study", "script").items():
         configs = list(dict.fromkeys(r.config for r in group))
         lines += [f"### {study}: {script}\n", "| env | " + " | ".join(configs) + " |", "|---|" + "---|" * len(configs)]
@@ -417,7 +449,11 @@ def table(runs: list[RunData], last: int) -> str:
             for i, (values, n_div, n) in enumerate(cells):
                 text = f"{np.mean(values):.2f} ± {np.std(values):.2f}" if values else "n/a"
                 text = f"**{text}**" if i == best and values else text
-                row.append(text + (f" † {n_div}/{n}" if n_div else "") + (f" ({len(values)}/{n} evaluated)" if len(values) < n else ""))
+                row.append(
+                    text
+                    + (f" † {n_div}/{n}" if n_div else "")
+                    + (f" ({len(values)}/{n} evaluated)" if len(values) < n else "")
+                )
             lines.append(f"| {env_id} | " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -438,7 +474,9 @@ def final(run: RunData, tag: str) -> float | None:
 def mean_std(values: list[float], n: int, digits: str) -> str:
     if not values:
         return "n/a"
-    return f"{np.mean(values):{digits}} ± {np.std(values):{digits}}" + (f" ({len(values)} of {n})" if len(values) < n else "")
+    return f"{np.mean(values):{digits}} ± {np.std(values):{digits}}" + (
+        f" ({len(values)} of {n})" if len(values) < n else ""
+    )
 
 
 def natural(text: str) -> list:
@@ -470,15 +508,22 @@ def metrics(last: int, train_window: int | None) -> dict[str, tuple[Callable[[Ru
 def summary(runs: list[RunData], last: int, train_window: int | None = None) -> str:
     """Markdown: per study and script, one row per (env, configuration)."""
     lines = [
-        f"Per configuration: n runs, how many diverged, the converged eval return (per run the mean of its last {last} evaluations), "
-        + (f"the mean return of the training episodes that ended in the last {train_window} steps, " if train_window else "")
+        "Per configuration: n runs, how many diverged, the converged "
+        f"eval return (per run the mean of its last {last} evaluations), "
+        + (
+            f"the mean return of the training episodes that ended in the last {train_window} steps, "
+            if train_window
+            else ""
+        )
         + "and the final (last logged) value of each diagnostic below; mean ± std over the runs (population std), "
         "'(k of n)' where only k runs have the value. Diverged runs are included.\n"
     ]
     for (study, script), group in by(runs, "study", "script").items():
         # the eval return has a column even where no run has evaluated yet
         values = {
-            name: m for name, m in metrics(last, train_window).items() if name == "eval return" or any(m[0](r) is not None for r in group)
+            name: m
+            for name, m in metrics(last, train_window).items()
+            if name == "eval return" or any(m[0](r) is not None for r in group)
         }
         columns = ["env", "config", "n", "diverged", *values]
         lines += [f"### {study}: {script}\n", "| " + " | ".join(columns) + " |", "|---" * len(columns) + "|"]
@@ -488,7 +533,10 @@ def summary(runs: list[RunData], last: int, train_window: int | None = None) -> 
             cell = cells[(env_id, config)]
             n = len(cell)
             row = [env_id, config, str(n), str(sum(r.diverged for r in cell))]
-            row += [mean_std([v for r in cell if (v := value(r)) is not None], n, digits) for value, digits in values.values()]
+            row += [
+                mean_std([v for r in cell if (v := value(r)) is not None], n, digits)
+                for value, digits in values.values()
+            ]
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -588,12 +636,22 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("root", type=Path, help="a folder of runs (searched recursively)")
     parser.add_argument("--out", type=Path, help="where the figures and table.md go (default <root>/plots)")
-    parser.add_argument("--last", type=int, default=5, help="evaluations at the end of a run that make its converged return")
-    parser.add_argument("--configs", nargs="+", help="only these configurations (e.g. the LQR landscapes of two of them)")
-    parser.add_argument("--include-unfinished", action="store_true", help="also plot and count runs that are running or interrupted")
-    parser.add_argument("--lqr-steps", type=int, nargs="+", help="LQR landscape snapshots (steps); default the first and the last")
     parser.add_argument(
-        "--train-window", type=int, help="add the mean return of the training episodes of each run's last STEPS steps to summary.md"
+        "--last", type=int, default=5, help="evaluations at the end of a run that make its converged return"
+    )
+    parser.add_argument(
+        "--configs", nargs="+", help="only these configurations (e.g. the LQR landscapes of two of them)"
+    )
+    parser.add_argument(
+        "--include-unfinished", action="store_true", help="also plot and count runs that are running or interrupted"
+    )
+    parser.add_argument(
+        "--lqr-steps", type=int, nargs="+", help="LQR landscape snapshots (steps); default the first and the last"
+    )
+    parser.add_argument(
+        "--train-window",
+        type=int,
+        help="add the mean return of the training episodes of each run's last STEPS steps to summary.md",
     )
     parser.add_argument(
         "--baseline",
@@ -613,7 +671,10 @@ def main(argv: list[str] | None = None) -> list[Path]:
     args = parser.parse_args(argv)
     runs = [r for r in load_runs(args.root) if not args.configs or r.config in args.configs]
     if not runs:
-        parser.error(f"no run (config.json) under {args.root}" + (f" of configurations {', '.join(args.configs)}" if args.configs else ""))
+        parser.error(
+            f"no run (config.json) under {args.root}"
+            + (f" of configurations {', '.join(args.configs)}" if args.configs else "")
+        )
     if args.compare:
         studies = {r.study for r in runs}
         if len(studies) > 1:
@@ -635,7 +696,10 @@ def main(argv: list[str] | None = None) -> list[Path]:
     if not args.include_unfinished:
         runs = [r for r in runs if r.status in FINISHED]
         if not runs:
-            parser.error(f"every run under {args.root} is unfinished (running or interrupted); add --include-unfinished to plot them")
+            parser.error(
+                f"every run under {args.root} is unfinished (running "
+                "or interrupted); add --include-unfinished to plot them"
+            )
     note = unfinished_note(unfinished, included=args.include_unfinished)
     if note:
         print(note)

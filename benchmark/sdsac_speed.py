@@ -83,13 +83,15 @@ def main() -> None:
     os.environ["OMP_NUM_THREADS"] = str(cli.threads)
     args = sd.Args(env_id="ALE/Pong-v5", cuda=False, eval_episodes=1, log_freq=10**9)
     print(
-        f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs visible; defaults: batch {args.batch_size}, hidden {args.critic_hidden}"
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs visible; defaults: batch "
+        f"{args.batch_size}, hidden {args.critic_hidden}"
     )
 
     rb = sd.ReplayBuffer(args.buffer_size, (84, 84), args.n_step, args.gamma, torch.device("cpu"))
     naive = 2 * sd.FRAME_STACK * 84 * 84
     print(
-        f"memory per stored transition: {rb.nbytes / args.buffer_size:.0f} bytes ({rb.nbytes / 2**20:.0f} MiB for {args.buffer_size}); obs+next_obs stacks: {naive} bytes"
+        f"memory per stored transition: {rb.nbytes / args.buffer_size:.0f} bytes ({rb.nbytes / 2**20:.0f} MiB for "
+        f"{args.buffer_size}); obs+next_obs stacks: {naive} bytes"
     )
     del rb
 
@@ -105,7 +107,10 @@ def main() -> None:
         finally:
             os.chdir(cwd)
     rate = summary["update_sps"]
-    print(f"end to end: {rate:.2f} gradient steps/s = {rate * args.update_frequency:.1f} environment steps/s in the update phase")
+    print(
+        f"end to end: {rate:.2f} gradient steps/s = "
+        f"{rate * args.update_frequency:.1f} environment steps/s in the update phase"
+    )
 
 
 if __name__ == "__main__":

@@ -100,10 +100,24 @@ def run_ours(module, opts, flags: dict, updates: int) -> None:
 
 def run_cleanrl(path: str, opts, updates: int) -> None:
     sys.path.insert(0, str(Path(path).resolve().parents[1]))  # its cleanrl_utils
-    sys.argv = [path, "--env-id", opts.env_id, "--seed", "1", "--no-cuda", "--learning-starts", str(opts.learning_starts)]
-    sys.argv += ["--total-timesteps", str(opts.learning_starts + updates + 1)]  # its updates start after learning_starts
+    sys.argv = [
+        path,
+        "--env-id",
+        opts.env_id,
+        "--seed",
+        "1",
+        "--no-cuda",
+        "--learning-starts",
+        str(opts.learning_starts),
+    ]
+    # its updates start after learning_starts
+    sys.argv += ["--total-timesteps", str(opts.learning_starts + updates + 1)]
     try:
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), warnings.catch_warnings():
+        with (
+            contextlib.redirect_stdout(io.StringIO()),
+            contextlib.redirect_stderr(io.StringIO()),
+            warnings.catch_warnings(),
+        ):
             warnings.simplefilter("ignore")
             runpy.run_path(path, run_name="__main__")
     finally:
@@ -145,7 +159,9 @@ def profile(module, opts, marks: Marks) -> None:
     print(f"{'op':<60} {'none':>8} {'MA-BN':>8} {'diff':>8}")
     for op in ops[: opts.profile_rows]:
         print(f"{op[:60]:<60} {none.get(op, 0):8.3f} {bn.get(op, 0):8.3f} {bn.get(op, 0) - none.get(op, 0):+8.3f}")
-    print(f"{'total':<60} {sum(none.values()):8.2f} {sum(bn.values()):8.2f} {sum(bn.values()) - sum(none.values()):+8.2f}")
+    print(
+        f"{'total':<60} {sum(none.values()):8.2f} {sum(bn.values()):8.2f} {sum(bn.values()) - sum(none.values()):+8.2f}"
+    )
 
 
 def main() -> None:
@@ -153,15 +169,21 @@ def main() -> None:
     parser.add_argument("--script", default="sac_mabn.py")
     parser.add_argument("--env-id", default="Hopper-v4")
     parser.add_argument("--learning-starts", type=int, default=1000)
-    parser.add_argument("--updates", type=int, default=300, help="update steps per run (the rate spans all but the first ~100)")
+    parser.add_argument(
+        "--updates", type=int, default=300, help="update steps per run (the rate spans all but the first ~100)"
+    )
     parser.add_argument("--repeats", type=int, default=3, help="rounds; the table shows the medians")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op threads, each setting in every round")
+    parser.add_argument(
+        "--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op threads, each setting in every round"
+    )
     parser.add_argument("--cleanrl", help="path of CleanRL's sac_continuous_action.py, measured beside ours")
     parser.add_argument("--profile", action="store_true", help="print the op-by-op profile instead of the table")
     parser.add_argument("--profile-rows", type=int, default=25)
     opts = parser.parse_args()
     if opts.updates < 2 * LOG_EVERY:
-        sys.exit(f"error: --updates must be at least {2 * LOG_EVERY}, so that the update phase has two charts/SPS logs.")
+        sys.exit(
+            f"error: --updates must be at least {2 * LOG_EVERY}, so that the update phase has two charts/SPS logs."
+        )
     warnings.filterwarnings("ignore")
     os.environ.setdefault("MUJOCO_GL", "egl")
     module = load(opts.script)
@@ -190,7 +212,9 @@ def main() -> None:
         f"{opts.repeats} rounds; load average (1 min) {load_before:.1f} before, {os.getloadavg()[0]:.1f} after; "
         f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY', 'unset')}"
     )
-    print(f"{'threads':>7} {'config':>8} {'steps/s':>8} {'vs none':>8} {'spread':>13} {'steps/CPU-s':>12} {'vs none':>8}")
+    print(
+        f"{'threads':>7} {'config':>8} {'steps/s':>8} {'vs none':>8} {'spread':>13} {'steps/CPU-s':>12} {'vs none':>8}"
+    )
     for threads in opts.threads:
         base_wall = statistics.median(w for w, _ in results[(threads, "none")])
         base_cpu = statistics.median(c for _, c in results[(threads, "none")])
@@ -199,11 +223,17 @@ def main() -> None:
             cpu = statistics.median(c for _, c in results[(threads, name)])
             med = statistics.median(wall)
             spread = f"{min(wall):.1f}-{max(wall):.1f}"
-            print(f"{threads:>7} {name:>8} {med:8.1f} {med / base_wall:8.2f} {spread:>13} {cpu:12.1f} {cpu / base_cpu:8.2f}")
+            print(
+                f"{threads:>7} {name:>8} {med:8.1f} {med / base_wall:8.2f} "
+                f"{spread:>13} {cpu:12.1f} {cpu / base_cpu:8.2f}"
+            )
         if opts.cleanrl:
             clean_wall = statistics.median(w for w, _ in results[(threads, "CleanRL")])
             clean_cpu = statistics.median(c for _, c in results[(threads, "CleanRL")])
-            print(f"{'':>7} no norm is {base_wall / clean_wall:.2f}x CleanRL's SAC (wall), {base_cpu / clean_cpu:.2f}x (CPU)")
+            print(
+                f"{'':>7} no norm is {base_wall / clean_wall:.2f}x "
+                f"CleanRL's SAC (wall), {base_cpu / clean_cpu:.2f}x (CPU)"
+            )
     sys.stdout.flush()
 
 

@@ -154,7 +154,12 @@ def per_mode(letter_flags: dict[str, dict[str, str]], **extra: str) -> dict[str,
 
 
 CRITIC_I = {"Critic-I-T": {"critic-modes": "TTT"}, "Critic-I-E": {"critic-modes": "ETT"}}
-ACTOR = {"TT": {"actor-modes": "TT"}, "TE": {"actor-modes": "TE"}, "ET": {"actor-modes": "ET"}, "Origin": {"actor-norm": "none"}}
+ACTOR = {
+    "TT": {"actor-modes": "TT"},
+    "TE": {"actor-modes": "TE"},
+    "ET": {"actor-modes": "ET"},
+    "Origin": {"actor-norm": "none"},
+}
 ADAM_LRS = ("1e-4", "3e-4", "1e-3", "3e-3")
 SGD_LRS = ("1e-3", "3e-3", "1e-2", "3e-2", "1e-1")
 NORMS = {"MA-BN": MA_BN, "LN": LN, "Origin": ORIGIN}
@@ -163,7 +168,11 @@ LQR_GAMMA = "0.9"
 
 
 def lr_grid(optimizer: str, lrs: tuple[str, ...]) -> dict[str, dict[str, str]]:
-    return {f"{norm}-lr{lr}": flags | {"optimizer": optimizer, "policy-lr": lr, "q-lr": lr} for norm, flags in NORMS.items() for lr in lrs}
+    return {
+        f"{norm}-lr{lr}": flags | {"optimizer": optimizer, "policy-lr": lr, "q-lr": lr}
+        for norm, flags in NORMS.items()
+        for lr in lrs
+    }
 
 
 STUDIES: dict[str, Study] = {
@@ -177,7 +186,11 @@ STUDIES: dict[str, Study] = {
             Grid(
                 "drqv2_mabn.py",
                 DMC3,
-                {f"{m}-batch{b}": f | {"batch-size": b} for m, f in CRITIC_I.items() for b in ("128", "256", "512", "1024")},
+                {
+                    f"{m}-batch{b}": f | {"batch-size": b}
+                    for m, f in CRITIC_I.items()
+                    for b in ("128", "256", "512", "1024")
+                },
             ),
         ),
         sweep="batch-size",
@@ -188,7 +201,11 @@ STUDIES: dict[str, Study] = {
             Grid(
                 "drqv2_mabn.py",
                 DMC3,
-                {f"{m}-buffer{n}": f | {"buffer-size": n} for m, f in CRITIC_I.items() for n in ("100000", "250000", "500000", "1000000")},
+                {
+                    f"{m}-buffer{n}": f | {"buffer-size": n}
+                    for m, f in CRITIC_I.items()
+                    for n in ("100000", "250000", "500000", "1000000")
+                },
             ),
         ),
         sweep="buffer-size",
@@ -199,7 +216,8 @@ STUDIES: dict[str, Study] = {
             Grid(
                 "drqv2_mabn.py",
                 DMC3,
-                CRITIC_I | {f"Critic-I-T-buffer_{x}": {"critic-modes": "TTT", "critic-i-mix-ratio": x} for x in ("8", "4", "2")},
+                CRITIC_I
+                | {f"Critic-I-T-buffer_{x}": {"critic-modes": "TTT", "critic-i-mix-ratio": x} for x in ("8", "4", "2")},
             ),
         ),
     ),
@@ -233,7 +251,10 @@ STUDIES: dict[str, Study] = {
                 "sac_mabn.py",
                 MUJOCO2,
                 {label: PAPER_SAC | flags for label, flags in ACTOR.items()}
-                | {f"{label}+critic-none": PAPER_SAC | flags | {"critic-norm": "none"} for label, flags in ACTOR.items()},
+                | {
+                    f"{label}+critic-none": PAPER_SAC | flags | {"critic-norm": "none"}
+                    for label, flags in ACTOR.items()
+                },
                 budget=PAPER_SAC_BUDGET,
             ),
             Grid("crossq_mabn.py", MUJOCO2, ACTOR),
@@ -283,7 +304,9 @@ STUDIES: dict[str, Study] = {
             Grid(
                 "ddpg_mabn.py",
                 ("LQR-v0",),
-                per_mode({"TTT": {"critic-modes": "TTT"}, "ETT": {"critic-modes": "ETT"}, "Origin": ORIGIN}, gamma=LQR_GAMMA),
+                per_mode(
+                    {"TTT": {"critic-modes": "TTT"}, "ETT": {"critic-modes": "ETT"}, "Origin": ORIGIN}, gamma=LQR_GAMMA
+                ),
             ),
         ),
     ),
@@ -316,7 +339,8 @@ STUDIES: dict[str, Study] = {
     ),
     # DDPG's Critic-III action is deterministic, SAC's, CrossQ's and DrQ-v2's are not: TD3's target smoothing on it
     "lqr-smoothing": Study(
-        "LQR, 20k steps: lqr-modes' critic-only ETT and TTT, MA-BN and Origin with TD3's target smoothing on Critic-III",
+        "LQR, 20k steps: lqr-modes' critic-only ETT and TTT, MA-BN "
+        "and Origin with TD3's target smoothing on Critic-III",
         (
             Grid(
                 "ddpg_mabn.py",
@@ -341,7 +365,8 @@ STUDIES: dict[str, Study] = {
             Grid(
                 "ddpg_mabn.py",
                 ("Maze-v0",),
-                {"Origin": ORIGIN, "MA-BN": MA_BN} | {f"MA-BN-critic-{m}": MA_BN | {"critic-modes": m} for m in ("ETE", "EEE")},
+                {"Origin": ORIGIN, "MA-BN": MA_BN}
+                | {f"MA-BN-critic-{m}": MA_BN | {"critic-modes": m} for m in ("ETE", "EEE")},
                 budget=(30_000, 5000, 1000),
             ),
         ),
@@ -366,18 +391,29 @@ STUDIES: dict[str, Study] = {
     # the same Pendulum budget as bn-before-linear's (50k steps), plus Origin
     "pendulum-critic-i": Study(
         "DDPG Pendulum-v1, BN before the linear layer: Critic-I E vs T, and Origin",
-        (Grid("ddpg_mabn.py", ("Pendulum-v1",), per_mode(CRITIC_I, **{"norm-position": "before-linear"}) | {"Origin": ORIGIN}),),
+        (
+            Grid(
+                "ddpg_mabn.py",
+                ("Pendulum-v1",),
+                per_mode(CRITIC_I, **{"norm-position": "before-linear"}) | {"Origin": ORIGIN},
+            ),
+        ),
         check=True,
     ),
     # pendulum-critic-i's T with buffer_x mixing in Critic-I (Fig. 3's test, on DDPG): does it close T's gap to E?
     "pendulum-buffer-mix": Study(
-        "DDPG Pendulum-v1, BN before the linear layer: Critic-I T with buffer_x mixing (x = 1, 2, 4, 8), beside T and E",
+        "DDPG Pendulum-v1, BN before the linear layer: Critic-I "
+        "T with buffer_x mixing (x = 1, 2, 4, 8), beside T and E",
         (
             Grid(
                 "ddpg_mabn.py",
                 ("Pendulum-v1",),
                 per_mode(
-                    CRITIC_I | {f"Critic-I-T-buffer_{x}": {"critic-modes": "TTT", "critic-i-mix-ratio": x} for x in ("1", "2", "4", "8")},
+                    CRITIC_I
+                    | {
+                        f"Critic-I-T-buffer_{x}": {"critic-modes": "TTT", "critic-i-mix-ratio": x}
+                        for x in ("1", "2", "4", "8")
+                    },
                     **{"norm-position": "before-linear"},
                 ),
             ),
@@ -437,14 +473,21 @@ def budget_flags(script: str, env_id: str, scale: float, budget: tuple[int, int,
     return flags
 
 
-def expand(name: str, scale: float = 1.0, seeds: tuple[int, ...] | None = None, overrides: dict[str, str] | None = None) -> list[Run]:
+def expand(
+    name: str, scale: float = 1.0, seeds: tuple[int, ...] | None = None, overrides: dict[str, str] | None = None
+) -> list[Run]:
     """The runs of a study. `overrides` (flag -> value) go to every run, after the study's own flags."""
     study = STUDIES[name]
     runs = []
     for grid in study.grids:
         for env_id in grid.envs:
             for config, flags in grid.configs.items():
-                merged = budget_flags(grid.script, env_id, scale, grid.budget) | ENV_FLAGS.get(env_id, {}) | flags | (overrides or {})
+                merged = (
+                    budget_flags(grid.script, env_id, scale, grid.budget)
+                    | ENV_FLAGS.get(env_id, {})
+                    | flags
+                    | (overrides or {})
+                )
                 for seed in seeds or study.seeds:
                     runs.append(Run(name, config, grid.script, env_id, seed, tuple(merged.items()), study.sweep))
     return runs
@@ -504,7 +547,11 @@ class Execute:
         argv = run.argv() + (["--resume", str(resume.relative_to(folder))] if resume else [])
         with open(folder / "stdout.log", "a") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, str(REPO / argv[0]), *argv[1:]], cwd=folder, stdout=log, stderr=subprocess.STDOUT, env=env
+                [sys.executable, str(REPO / argv[0]), *argv[1:]],
+                cwd=folder,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
             )
             rc = self.proc.wait()
         return finished_status(folder) or f"failed (exit {rc}, see {folder / 'stdout.log'})"
@@ -536,11 +583,18 @@ def make_executor(out: Path, cluster: Cluster):
     import submitit
 
     executor = submitit.AutoExecutor(folder=out / "_submitit" / "%j", cluster="slurm" if cluster.slurm else "local")
-    params = {"timeout_min": cluster.timeout_min, "gpus_per_node": cluster.gpus, "cpus_per_task": cluster.cpus, "name": "ma-bn"}
+    params = {
+        "timeout_min": cluster.timeout_min,
+        "gpus_per_node": cluster.gpus,
+        "cpus_per_task": cluster.cpus,
+        "name": "ma-bn",
+    }
     if cluster.mem_gb:
         params["mem_gb"] = cluster.mem_gb
     if cluster.slurm:
-        params |= {"slurm_array_parallelism": cluster.workers} | ({"slurm_partition": cluster.partition} if cluster.partition else {})
+        params |= {"slurm_array_parallelism": cluster.workers} | (
+            {"slurm_partition": cluster.partition} if cluster.partition else {}
+        )
     executor.update_parameters(**params)
     return executor
 
@@ -560,7 +614,9 @@ def submit(runs: list[Run], out: Path, cluster: Cluster, wait: bool = True) -> d
     """Run (locally, at most cluster.workers at once) or submit (SLURM) the unfinished runs; returns
     "<study>/<run name>" -> status (SLURM without wait: the job id). Each run's status is printed as it
     ends, so a long study shows its finished runs (and failures, with their logs) long before its end."""
-    results = {f"{run.study}/{run.name}": f"skipped ({s})" for run in runs if (s := finished_status(run_folder(out, run)))}
+    results = {
+        f"{run.study}/{run.name}": f"skipped ({s})" for run in runs if (s := finished_status(run_folder(out, run)))
+    }
     pending = [run for run in runs if f"{run.study}/{run.name}" not in results]
     if not pending:
         return results
@@ -609,21 +665,34 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> dict[str, str]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("study", nargs="*", help=f"the studies to run, one pool of workers for all: {', '.join(STUDIES)}")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "study", nargs="*", help=f"the studies to run, one pool of workers for all: {', '.join(STUDIES)}"
+    )
     parser.add_argument("--list", action="store_true", help="list the studies and their number of runs")
     parser.add_argument("--dry-run", action="store_true", help="print the runs' folders and commands; run nothing")
     parser.add_argument("--out", type=Path, default=Path("results"), help="output folder (one subfolder per study)")
-    parser.add_argument("--scale", type=float, default=1.0, help="multiply every step budget (e.g. 0.01 for a quick look)")
+    parser.add_argument(
+        "--scale", type=float, default=1.0, help="multiply every step budget (e.g. 0.01 for a quick look)"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", help="seeds (default 1 2 3 4 5)")
     parser.add_argument("--envs", nargs="+", help="only these env ids of the study")
     parser.add_argument("--configs", nargs="+", help="only these configurations of the study")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], help="flag=value added to every run (repeatable)")
-    parser.add_argument("--workers", type=int, default=1, help="runs at once (locally: processes; SLURM: array parallelism)")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], help="flag=value added to every run (repeatable)"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=1, help="runs at once (locally: processes; SLURM: array parallelism)"
+    )
     parser.add_argument("--slurm", action="store_true", help="submit to SLURM through submitit instead of running here")
     parser.add_argument("--partition", help="SLURM partition")
     parser.add_argument(
-        "--gpus", type=int, default=0, help="GPUs per run (locally: 0 hides every GPU from the runs, 1 lets each see GPU 0)"
+        "--gpus",
+        type=int,
+        default=0,
+        help="GPUs per run (locally: 0 hides every GPU from the runs, 1 lets each see GPU 0)",
     )
     parser.add_argument("--cpus", type=int, default=1, help="CPUs per run")
     parser.add_argument("--mem-gb", type=int, help="memory per run")
@@ -645,16 +714,25 @@ def main(argv: list[str] | None = None) -> dict[str, str]:
         parser.error("--workers and --scale must be positive")
     overrides, seeds = parse_overrides(args.overrides), tuple(args.seeds) if args.seeds else None
     runs = [run for name in args.study for run in expand(name, args.scale, seeds, overrides)]
-    runs = [r for r in runs if (not args.envs or r.env_id in args.envs) and (not args.configs or r.config in args.configs)]
+    runs = [
+        r for r in runs if (not args.envs or r.env_id in args.envs) and (not args.configs or r.config in args.configs)
+    ]
     if not runs:
         parser.error("no run matches --envs / --configs")
     stale = [(run, argv) for run in runs if (argv := other_command(run_folder(args.out, run), run))]
     if args.dry_run:
         for run in runs:
             folder = run_folder(args.out, run)
-            status = "made by another command: refused" if other_command(folder, run) else finished_status(folder) or "to run"
+            status = (
+                "made by another command: refused"
+                if other_command(folder, run)
+                else finished_status(folder) or "to run"
+            )
             print(f"{folder}  [{status}]\n    {shell_command(run)}")
-        print(f"{len(runs)} runs" + (f", {len(stale)} refused (their folders hold another command's runs)" if stale else ""))
+        print(
+            f"{len(runs)} runs"
+            + (f", {len(stale)} refused (their folders hold another command's runs)" if stale else "")
+        )
         return {}
     if stale:
         run, argv = stale[0]
@@ -667,7 +745,8 @@ def main(argv: list[str] | None = None) -> dict[str, str]:
     failed = [name for name, status in results.items() if status.startswith("failed")]
     skipped = sum(status.startswith("skipped") for status in results.values())
     print(
-        f"{len(results)} runs: {skipped} already done (skipped), {len(results) - skipped - len(failed)} run or submitted, {len(failed)} failed"
+        f"{len(results)} runs: {skipped} already done (skipped), {len(results) - skipped - len(failed)} run or "
+        f"submitted, {len(failed)} failed"
     )
     return results
 

@@ -44,7 +44,9 @@ def load_script(name: str):
 def run_cli(script: str, *flags: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
     # one thread: tiny networks gain nothing from two, and OpenMP spin-waits collapse on a busy machine
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, str(ROOT / script), *flags], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, str(ROOT / script), *flags], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def only_run_dir(cwd: Path) -> Path:

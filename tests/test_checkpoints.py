@@ -23,21 +23,24 @@ CASES = {
     "ddpg_mabn.py": (f"--env-id Pendulum-v1 {TINY_MLP}", 1500, 200, 50),
     "sac_mabn.py": (f"--env-id Hopper-v4 {TINY_MLP}", 1500, 200, 50),
     "crossq_mabn.py": (
-        "--env-id Hopper-v4 --learning-starts 100 --batch-size 8 --actor-hidden 8 8 --critic-width 16 --buffer-size 5000 --brn-warmup-steps 150",
+        "--env-id Hopper-v4 --learning-starts 100 --batch-size 8 --actor-hidden "
+        "8 8 --critic-width 16 --buffer-size 5000 --brn-warmup-steps 150",
         1500,
         200,
         50,
     ),
     "drqv2_mabn.py": (
-        "--env-id cartpole_swingup --action-repeat 8 --learning-starts 160 --batch-size 4 --feature-dim 4 --actor-hidden 8 8"
+        "--env-id cartpole_swingup --action-repeat 8 --learning-starts "
+        "160 --batch-size 4 --feature-dim 4 --actor-hidden 8 8"
         " --critic-hidden 8 8 --buffer-size 3000",
         1600,
         240,
         40,
     ),
     "sdsac_mabn.py": (
-        "--learning-starts 100 --batch-size 4 --buffer-size 2000 --actor-hidden 8 --critic-hidden 8 --update-frequency 4"
-        " --max-episode-frames 1000",
+        "--learning-starts 100 --batch-size 4 --buffer-size 2000 "
+        "--actor-hidden 8 --critic-hidden 8 "
+        "--update-frequency 4 --max-episode-frames 1000",
         1200,
         200,
         40,
@@ -49,7 +52,12 @@ def train_until_sigterm(script: str, flags: list[str], tmp_path) -> subprocess.P
     """Start a training through the CLI and send it SIGTERM once its first periodic checkpoint exists."""
     env = os.environ | {"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / script), *flags], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [sys.executable, str(ROOT / script), *flags],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     deadline = time.time() + 600  # a guard against a hang only: a slow or busy machine may take minutes
     while not list(tmp_path.glob("runs/*/checkpoints/step_*.pt")) and proc.poll() is None and time.time() < deadline:
@@ -81,7 +89,15 @@ def assert_same(a, b, where: str = "") -> None:
 @pytest.mark.parametrize("script", list(CASES))
 def test_sigterm_checkpoint_roundtrip_resume_and_refusals(script, tmp_path, monkeypatch, request):
     flags, total, freq, log_freq = CASES[script]
-    flags = [*flags.split(), "--total-timesteps", str(total), "--checkpoint-freq", str(freq), "--log-freq", str(log_freq)]
+    flags = [
+        *flags.split(),
+        "--total-timesteps",
+        str(total),
+        "--checkpoint-freq",
+        str(freq),
+        "--log-freq",
+        str(log_freq),
+    ]
     flags += ["--eval-freq", str(10 * total), "--eval-episodes", "1"]
 
     # SIGTERM mid-way: a checkpoint, status interrupted, exit 130
@@ -91,7 +107,8 @@ def test_sigterm_checkpoint_roundtrip_resume_and_refusals(script, tmp_path, monk
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "interrupted" and freq <= summary["steps"] < total
     assert (
-        f"SIGTERM: wrote {os.path.join('runs', run_dir.name, 'checkpoints', 'step_' + str(summary['steps']) + '.pt')}" in proc.stderr_text
+        f"SIGTERM: wrote {os.path.join('runs', run_dir.name, 'checkpoints', 'step_' + str(summary['steps']) + '.pt')}"
+        in proc.stderr_text
     )
     module = load_script(script)
     ckpts = module.checkpoint_files(str(run_dir / "checkpoints"))
@@ -169,7 +186,14 @@ def test_no_checkpoint_buffer_resumes_and_refills(tmp_path, monkeypatch, capsys,
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     request.addfinalizer(lambda: torch.set_num_threads(threads))
-    tiny = dict(env_id="Pendulum-v1", learning_starts=100, batch_size=8, actor_hidden=(8, 8), critic_hidden=(8, 8), buffer_size=5000)
+    tiny = dict(
+        env_id="Pendulum-v1",
+        learning_starts=100,
+        batch_size=8,
+        actor_hidden=(8, 8),
+        critic_hidden=(8, 8),
+        buffer_size=5000,
+    )
     tiny |= dict(eval_freq=10_000, eval_episodes=1, log_freq=50)
     first = module.main(module.Args(**tiny, total_timesteps=300, checkpoint_freq=200, checkpoint_buffer=False))
     last = module.checkpoint_files(os.path.join(first["run_dir"], "checkpoints"))[-1]
@@ -201,8 +225,20 @@ def test_studies_runner_resumes_a_preempted_run(tmp_path):
     spec = importlib.util.spec_from_file_location("studies", ROOT / "benchmark" / "studies.py")
     studies = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(studies)
-    flags = {"total-timesteps": "1500", "learning-starts": "100", "checkpoint-freq": "200", "batch-size": "8", "buffer-size": "5000"}
-    flags |= {"actor-hidden": "8 8", "critic-hidden": "8 8", "eval-freq": "30000", "eval-episodes": "1", "log-freq": "50"}
+    flags = {
+        "total-timesteps": "1500",
+        "learning-starts": "100",
+        "checkpoint-freq": "200",
+        "batch-size": "8",
+        "buffer-size": "5000",
+    }
+    flags |= {
+        "actor-hidden": "8 8",
+        "critic-hidden": "8 8",
+        "eval-freq": "30000",
+        "eval-episodes": "1",
+        "log-freq": "50",
+    }
     run = studies.Run("t", "tiny", "ddpg_mabn.py", "Pendulum-v1", 1, tuple(flags.items()))
     job, status = studies.Execute(), []
     thread = threading.Thread(target=lambda: status.append(job(run, str(tmp_path))))

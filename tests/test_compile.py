@@ -26,7 +26,12 @@ B = 8
 # MABN_ALL_COMPILE_TESTS=1 runs all four everywhere. DrQ-v2's and SD-SAC's tests always run (10-15 s each).
 MODES = [("TT", "ETT"), ("TE", "TTT"), ("ET", "EET"), ("EE", "TEE")]
 ALL = os.environ.get("MABN_ALL_COMPILE_TESTS") == "1"
-CASES = [(name, *modes) for name in ("ddpg", "sac", "crossq") for modes in MODES if ALL or name == "sac" or modes[1] in ("ETT", "TEE")]
+CASES = [
+    (name, *modes)
+    for name in ("ddpg", "sac", "crossq")
+    for modes in MODES
+    if ALL or name == "sac" or modes[1] in ("ETT", "TEE")
+]
 STEPS = 12
 
 
@@ -74,18 +79,28 @@ def agent(name: str, actor_modes: str, critic_modes: str, **flags):
     m = script(name)
     hidden = {"critic_width": 8} if name == "crossq" else {"critic_hidden": (8,)}
     args = m.Args(
-        env_id="Pendulum-v1", actor_hidden=(8,), batch_size=B, actor_modes=actor_modes, critic_modes=critic_modes, **hidden | flags
+        env_id="Pendulum-v1",
+        actor_hidden=(8,),
+        batch_size=B,
+        actor_modes=actor_modes,
+        critic_modes=critic_modes,
+        **hidden | flags,
     )
     torch.manual_seed(0)
     actor = m.Actor(SPACES, args.actor_hidden, m.norm_config(args, args.actor_norm))
     if name == "crossq":
         qf = m.TwinCritic(SPACES, args.critic_width, m.norm_config(args, args.critic_norm))
     else:
-        qf = (m.Critic if name == "ddpg" else m.TwinCritic)(SPACES, args.critic_hidden, m.norm_config(args, args.critic_norm))
+        qf = (m.Critic if name == "ddpg" else m.TwinCritic)(
+            SPACES, args.critic_hidden, m.norm_config(args, args.critic_norm)
+        )
     a = SimpleNamespace(m=m, args=args, actor=actor, qf=qf, q_opt=m.make_optimizer(qf.parameters(), args, 1e-3))
     a.actor_opt = m.make_optimizer(actor.parameters(), args, 1e-3)
     if name == "ddpg":
-        a.actor_target, a.qf_target = m.copy.deepcopy(actor).requires_grad_(False), m.copy.deepcopy(qf).requires_grad_(False)
+        a.actor_target, a.qf_target = (
+            m.copy.deepcopy(actor).requires_grad_(False),
+            m.copy.deepcopy(qf).requires_grad_(False),
+        )
     else:
         if name == "sac":
             a.qf_target = m.copy.deepcopy(qf).requires_grad_(False)
@@ -126,8 +141,8 @@ def warmup_steps(a) -> int:
 
 def train(name: str, a, passes: tuple, steps: range, g: torch.Generator, after_warmup=None) -> list[dict]:
     """The training loop's update schedule: acting (actor in E), the critic step, the actor steps, the target update,
-    and after the warm-up an evaluation (every network in E). passes: the steps' passes (for sac_mabn.py, crossq_mabn.py and ddpg_mabn.py their steps,
-    update_critic and update_actor)."""
+    and after the warm-up an evaluation (every network in E). passes: the steps' passes (for sac_mabn.py, crossq_mabn.py
+    and ddpg_mabn.py their steps, update_critic and update_actor)."""
     m, args, out = a.m, a.args, []
     for step in steps:
         m.set_mode(a.actor, "E")
@@ -169,7 +184,8 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
     # bugs caught: a set_mode that dynamo cannot trace (a graph break per pass), a step whose compiled graph depends on
     # what the previous step or an evaluation left behind (a recompile whenever they differ), an optimizer step inside
     # the graph (graph breaks), a backward left out of the graph, compiled steps that compute something else than eager
-    norms = {"actor_norm": "bn", "critic_norm": "bn"} if name == "crossq" else {}  # brn: test_batch_renorm_recompiles_once
+    # brn: test_batch_renorm_recompiles_once
+    norms = {"actor_norm": "bn", "critic_norm": "bn"} if name == "crossq" else {}
     eager, compiled = agent(name, actor_modes, critic_modes, **norms), agent(name, actor_modes, critic_modes, **norms)
     # aot_eager (AOTAutograd's functionalization, what inductor compiles) for MA-BN's modes; dynamo alone for the others
     backend = "aot_eager" if critic_modes == "ETT" else "eager"
@@ -185,7 +201,9 @@ def test_compiled_steps_never_recompile_nor_break_and_give_the_eager_numbers(nam
     torch.manual_seed(1)
     expected = train(name, eager, eager_passes, range(STEPS), torch.Generator().manual_seed(2))
     torch.manual_seed(1)
-    got = train(name, compiled, passes, range(STEPS), torch.Generator().manual_seed(2), lambda: warm.update(counters["stats"]))
+    got = train(
+        name, compiled, passes, range(STEPS), torch.Generator().manual_seed(2), lambda: warm.update(counters["stats"])
+    )
 
     assert not counters["graph_break"], dict(counters["graph_break"])
     # bug caught: update_steps ignoring --compile (the eager steps run and nothing compiled is checked)
@@ -238,7 +256,11 @@ def test_main_compiles_each_step_once(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     compiled = []
     real = m.compile_gradients
-    monkeypatch.setattr(m, "compile_gradients", lambda gradients, backend: compiled.append(gradients.__name__) or real(gradients, "eager"))
+    monkeypatch.setattr(
+        m,
+        "compile_gradients",
+        lambda gradients, backend: compiled.append(gradients.__name__) or real(gradients, "eager"),
+    )
     sizes = {"actor_hidden": (8,), "critic_hidden": (8,), "batch_size": B}
     args = m.Args(
         env_id="Pendulum-v1",
@@ -285,14 +307,23 @@ def test_drqv2_update_compiles_once_and_gives_the_eager_numbers():
     # update_steps leaving a pass eager under --compile
     m = script("drqv2")
     obs_shape, act_dim = (9, 16, 16), 2
-    args = m.Args(batch_size=B, feature_dim=6, actor_hidden=(8,), critic_hidden=(8,), env_id="cartpole_swingup", critic_modes="ETT")
+    args = m.Args(
+        batch_size=B,
+        feature_dim=6,
+        actor_hidden=(8,),
+        critic_hidden=(8,),
+        env_id="cartpole_swingup",
+        critic_modes="ETT",
+    )
     runs, warm = {}, {}
     torch._dynamo.reset()
     counters.clear()
     for kind in ("eager", "compiled"):
         torch.manual_seed(0)
         nets = m.make_nets(obs_shape, act_dim, args, torch.device("cpu"))
-        optimizers = m.Optimizers(*(torch.optim.SGD(getattr(nets, k).parameters(), lr=1e-2) for k in m.Optimizers._fields))
+        optimizers = m.Optimizers(
+            *(torch.optim.SGD(getattr(nets, k).parameters(), lr=1e-2) for k in m.Optimizers._fields)
+        )
         compiled = dataclasses.replace(args, compile=kind == "compiled")
         update_critic, update_actor = m.update_steps(nets, optimizers, compiled, backend="aot_eager")
         g, out = torch.Generator().manual_seed(1), []
@@ -326,7 +357,9 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
     # ignored by update_steps
     m = script("sdsac")
     obs_shape, n_actions = (4, 36, 36), 3
-    args = m.Args(batch_size=B, actor_hidden=(8,), critic_hidden=(8,), env_id="ALE/Pong-v5", critic_modes="ETT", autotune=True)
+    args = m.Args(
+        batch_size=B, actor_hidden=(8,), critic_hidden=(8,), env_id="ALE/Pong-v5", critic_modes="ETT", autotune=True
+    )
     runs, warm = {}, {}
     torch._dynamo.reset()
     counters.clear()
@@ -335,14 +368,20 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
         encoder = m.Encoder(obs_shape)
         actor = m.Actor(encoder.out_dim, n_actions, args.actor_hidden, m.norm_config(args, args.actor_norm))
         qf = m.TwinCritic(encoder.out_dim, n_actions, args.critic_hidden, m.norm_config(args, args.critic_norm))
-        encoder_target, qf_target = copy.deepcopy(encoder).requires_grad_(False), copy.deepcopy(qf).requires_grad_(False)
+        encoder_target, qf_target = (
+            copy.deepcopy(encoder).requires_grad_(False),
+            copy.deepcopy(qf).requires_grad_(False),
+        )
         q_opt, actor_opt = (
             torch.optim.SGD([*encoder.parameters(), *qf.parameters()], lr=1e-2),
             torch.optim.SGD(actor.parameters(), lr=1e-2),
         )
         log_alpha = torch.tensor(-1.0, requires_grad=True)
         alpha, alpha_opt = log_alpha.detach().exp(), torch.optim.Adam([log_alpha], lr=1e-3)
-        nets, optimizers = m.Nets(encoder, actor, qf, encoder_target, qf_target), m.Optimizers(actor_opt, q_opt, alpha_opt)
+        nets, optimizers = (
+            m.Nets(encoder, actor, qf, encoder_target, qf_target),
+            m.Optimizers(actor_opt, q_opt, alpha_opt),
+        )
         temperature = m.Temperature(log_alpha, alpha, 0.5)
         steps_args = dataclasses.replace(args, compile=kind == "compiled")
         update_critic, update_actor = m.update_steps(nets, optimizers, temperature, steps_args, backend="aot_eager")
@@ -372,8 +411,9 @@ def test_sdsac_steps_compile_once_and_give_the_eager_numbers():
 
 
 def test_gpu_speed_says_it_has_no_gpu_and_runs_a_tiny_cpu_version(capsys):
-    # bugs caught: the GPU benchmark failing (instead of saying so) on a machine without CUDA, or broken on the paths a
-    # CPU can run: the scripts' update wiring, the compiled passes, CudaGraphModule's wrapping (which passes through here)
+    # bugs caught: the GPU benchmark failing (instead of saying so) on a machine without CUDA, or broken on
+    # the paths a CPU can run: the scripts' update wiring, the compiled passes, CudaGraphModule's wrapping
+    # (which passes through here)
     sys.path.insert(0, str(ROOT / "benchmark"))
     import gpu_speed
 
@@ -391,7 +431,9 @@ def test_a_run_may_resume_with_compile_switched_on(name, monkeypatch):
     # compiled on a faster machine (the same math; only the float rounding differs, as with --cuda)
     m = script(name)
     saved = m.asdict(m.Args())
-    monkeypatch.setattr(m, "read_checkpoint", lambda path: {"config": saved, "path": path, "objects": {"buffer": None}, "step": 10})
+    monkeypatch.setattr(
+        m, "read_checkpoint", lambda path: {"config": saved, "path": path, "objects": {"buffer": None}, "step": 10}
+    )
     switched = {"compile": True} | ({"cudagraphs": True} if "cudagraphs" in saved else {})
     args, _ = m.resume_args(m.Args(resume="step_10.pt", **switched))
     assert all(getattr(args, k) is True for k in switched)

@@ -30,7 +30,9 @@ def counted_updates(m, monkeypatch) -> dict:
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_main_counts_its_updates_keeps_its_latest_losses_in_the_run_and_refreshes_alpha_in_place(script, monkeypatch, tmp_path, capsys):
+def test_main_counts_its_updates_keeps_its_latest_losses_in_the_run_and_refreshes_alpha_in_place(
+    script, monkeypatch, tmp_path, capsys
+):
     # bugs caught: main's loop without run.count_update() (summary.json's updates and update SPS then 0), main
     # keeping the losses in a dict of its own (`metrics = {}` and `metrics |= update_critic(data)`: a checkpoint then
     # saves no loss, and a resumed run logs none until each is computed again), update_actor no longer refreshing the

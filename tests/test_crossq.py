@@ -63,7 +63,8 @@ def random_batch(n: int, seed: int) -> "cq.Batch":
 def build(norm: str = "bn", **overrides):
     """Tiny actor and critic with their optimizers, as main() builds them."""
     args = cq.Args(
-        **{"actor_norm": norm, "critic_norm": norm, "actor_hidden": (8, 8), "critic_width": 8, "brn_warmup_steps": 0} | overrides
+        **{"actor_norm": norm, "critic_norm": norm, "actor_hidden": (8, 8), "critic_width": 8, "brn_warmup_steps": 0}
+        | overrides
     )
     torch.manual_seed(0)
     actor = cq.Actor(FAKE_ENV, args.actor_hidden, cq.norm_config(args, args.actor_norm))
@@ -85,7 +86,13 @@ def update_steps(m, **given) -> tuple:
     """crossq_mabn.py's update_critic(data) and update_actor(data, buffer_x), built as its main builds them from
     build()'s networks, temperature and optimizers, each followed by main's count of BatchRenorm's warm-up; `given`
     replaces some of them (actor=..., q_optimizer=...)."""
-    parts = {"actor": m.actor, "qf": m.qf, "log_alpha": m.log_alpha, "alpha": m.alpha, "target_entropy": -float(ACT_DIM)}
+    parts = {
+        "actor": m.actor,
+        "qf": m.qf,
+        "log_alpha": m.log_alpha,
+        "alpha": m.alpha,
+        "target_entropy": -float(ACT_DIM),
+    }
     parts |= {"actor_optimizer": m.actor_opt, "q_optimizer": m.q_opt, "alpha_optimizer": m.alpha_opt} | given
     temperature = cq.Temperature(parts["log_alpha"], parts["alpha"], parts["target_entropy"])
     optimizers = cq.Optimizers(parts["actor_optimizer"], parts["q_optimizer"], parts["alpha_optimizer"])
@@ -118,13 +125,23 @@ def record_passes(nets: dict[str, torch.nn.Module]) -> list[dict]:
     def hooks(name: str, index: int, layer: torch.nn.Module):
         def pre(module, inputs):
             if index == 0:
-                passes.append({"net": name, "training": [], "batch": inputs[0].shape[-1], "moved": [], "input": inputs[0].detach().clone()})
+                passes.append(
+                    {
+                        "net": name,
+                        "training": [],
+                        "batch": inputs[0].shape[-1],
+                        "moved": [],
+                        "input": inputs[0].detach().clone(),
+                    }
+                )
             passes[-1]["training"].append(module.training)
             module._before = (module.running_mean.clone(), module.running_var.clone())
 
         def post(module, inputs, output):
             mean, var = module._before
-            passes[-1]["moved"].append(not (torch.equal(mean, module.running_mean) and torch.equal(var, module.running_var)))
+            passes[-1]["moved"].append(
+                not (torch.equal(mean, module.running_mean) and torch.equal(var, module.running_var))
+            )
             if index == 0:
                 passes[-1]["stats"] = (mean, module.running_mean.clone())
 
@@ -156,18 +173,26 @@ def test_every_step_runs_in_its_mode(actor_modes, critic_modes, norm):
     update_critic, update_actor = update_steps(m)
     actor_before = params(m.actor)
     update_critic(data)
-    assert all(torch.equal(a, b) for a, b in zip(actor_before, params(m.actor), strict=True)), "the critic step moved the actor"
+    assert all(torch.equal(a, b) for a, b in zip(actor_before, params(m.actor), strict=True)), (
+        "the critic step moved the actor"
+    )
     critic_before = params(m.qf)
     metrics = update_actor(data, None)
-    assert all(torch.equal(a, b) for a, b in zip(critic_before, params(m.qf), strict=True)), "the actor step moved the critic"
-    assert not all(torch.equal(a, b) for a, b in zip(actor_before, params(m.actor), strict=True)), "the actor step did nothing"
+    assert all(torch.equal(a, b) for a, b in zip(critic_before, params(m.qf), strict=True)), (
+        "the actor step moved the critic"
+    )
+    assert not all(torch.equal(a, b) for a, b in zip(actor_before, params(m.actor), strict=True)), (
+        "the actor step did nothing"
+    )
     assert all(p.requires_grad for p in m.qf.parameters())
     assert all(torch.isfinite(v) for v in metrics.values())
 
     assert [(p["net"], p["batch"]) for p in passes] == [(net, n) for net, _, n in expected]
     for p, (net, letter, _) in zip(passes, expected, strict=True):
         assert p["training"] == [letter == "T"] * len(p["training"]), f"{net} pass in the wrong mode"
-        assert p["moved"] == [letter == "T"] * len(p["moved"]), f"{net} running statistics moved in an E pass or stayed in a T pass"
+        assert p["moved"] == [letter == "T"] * len(p["moved"]), (
+            f"{net} running statistics moved in an E pass or stayed in a T pass"
+        )
 
     if joint:
         # the joint pass: its rows are [(s_t, a_t); (s_{t+1}, a_{t+1})], its statistics span both halves
@@ -178,7 +203,9 @@ def test_every_step_runs_in_its_mode(actor_modes, critic_modes, norm):
         old, new = p["stats"]
         momentum = m.qf.net.net[0].momentum
         assert torch.allclose(new.view(2, -1), (1 - momentum) * old.view(2, -1) + momentum * x.mean(1), atol=1e-6)
-        assert not torch.allclose(new.view(2, -1)[0], (1 - momentum) * old.view(2, -1)[0] + momentum * x[:, :B].mean(1), atol=1e-3)
+        assert not torch.allclose(
+            new.view(2, -1)[0], (1 - momentum) * old.view(2, -1)[0] + momentum * x[:, :B].mean(1), atol=1e-3
+        )
 
 
 @pytest.mark.parametrize("norm", ["bn", "brn"])
@@ -349,7 +376,9 @@ def test_actor_and_temperature_losses_by_hand(critic_modes, mix, target_entropy)
     no_step = torch.optim.SGD(m.actor.parameters(), lr=0.0)
     torch.manual_seed(3)
     temperature = {"log_alpha": log_alpha, "alpha": alpha, "target_entropy": target_entropy}
-    _, update_actor = update_steps(m, **temperature, actor_optimizer=no_step, alpha_optimizer=torch.optim.Adam([log_alpha], lr=0.1))
+    _, update_actor = update_steps(
+        m, **temperature, actor_optimizer=no_step, alpha_optimizer=torch.optim.Adam([log_alpha], lr=0.1)
+    )
     metrics = update_actor(data, extra)
 
     torch.manual_seed(3)  # the same noise: Actor-I's sample
@@ -367,8 +396,12 @@ def test_actor_and_temperature_losses_by_hand(critic_modes, mix, target_entropy)
     torch.testing.assert_close(metrics["losses/alpha_loss"], -(0.3 * (log_pi.detach() + target_entropy)).mean(), **TOL)
     assert (log_alpha.item() > math.log(0.3)) == (target_entropy > 0) and torch.equal(alpha, log_alpha.detach().exp())
     a_c = x[:, OBS_DIM:].detach()  # every action of Critic-I's batch
-    torch.testing.assert_close(metrics["diagnostics/a_mean_diff"], torch.linalg.vector_norm(a_c.mean(0) - data.actions.mean(0)), **TOL)
-    torch.testing.assert_close(metrics["diagnostics/a_var_diff"], torch.linalg.vector_norm(a_c.var(0) - data.actions.var(0)), **TOL)
+    torch.testing.assert_close(
+        metrics["diagnostics/a_mean_diff"], torch.linalg.vector_norm(a_c.mean(0) - data.actions.mean(0)), **TOL
+    )
+    torch.testing.assert_close(
+        metrics["diagnostics/a_var_diff"], torch.linalg.vector_norm(a_c.var(0) - data.actions.var(0)), **TOL
+    )
     torch.testing.assert_close(m.qf.critic_i_batch, x.detach(), **TOL)
 
 
@@ -392,9 +425,9 @@ class StepLog(gym.Wrapper):
 
 
 def test_evaluation_acts_deterministically_in_env_units_and_moves_nothing():
-    # bugs caught: the env fed the policy's [-1, 1] action instead of its own units; a stochastic evaluation action
-    # or one from the running statistics' opposite (a T pass on one state); a running statistic moved by evaluation;
-    # a return summed over the wrong steps. (The Q bias is REDQ's estimate, tested with CrossQ's units in test_q_bias.py)
+    # bugs caught: the env fed the policy's [-1, 1] action instead of its own units; a stochastic evaluation action or
+    # one from the running statistics' opposite (a T pass on one state); a running statistic moved by evaluation; a
+    # return summed over the wrong steps. (The Q bias is REDQ's estimate, tested with CrossQ's units in test_q_bias.py)
     env = StepLog(gym.make("Pendulum-v1", max_episode_steps=6))  # actions in [-2, 2]
     env.reset(seed=0)
     args = cq.Args(actor_norm="bn", critic_norm="bn", actor_hidden=(8,), critic_width=8, eval_episodes=2)
@@ -409,7 +442,9 @@ def test_evaluation_acts_deterministically_in_env_units_and_moves_nothing():
     assert len(env.steps) == 12 and result.keys() == {"eval/episodic_return"}
     obs = torch.as_tensor(np.array([s["obs"] for s in env.steps]), dtype=torch.float32)
     mean = by_hand(actor.net, obs, "E", running_stats(actor))[0][0, :, :1]
-    np.testing.assert_allclose(np.array([s["action"] for s in env.steps]), 2 * torch.tanh(mean).detach().numpy(), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.array([s["action"] for s in env.steps]), 2 * torch.tanh(mean).detach().numpy(), rtol=1e-5
+    )
     assert result["eval/episodic_return"] == pytest.approx(sum(s["reward"] for s in env.steps) / 2, rel=1e-6)
 
 
@@ -462,7 +497,9 @@ def test_training_loop_storage_scaling_acting_and_policy_delay(tmp_path, monkeyp
 
     def recording_update_steps(*a):
         update_critic, update_actor = real_update_steps(*a)
-        return (lambda *d: calls.append("critic") or update_critic(*d)), (lambda *d: calls.append("actor") or update_actor(*d))
+        return (lambda *d: calls.append("critic") or update_critic(*d)), (
+            lambda *d: calls.append("actor") or update_actor(*d)
+        )
 
     monkeypatch.setattr(cq, "update_steps", recording_update_steps)
     for name, cls in (("ReplayBuffer", RecordingBuffer), ("Actor", RecordingActor), ("TwinCritic", RecordingCritic)):
@@ -470,7 +507,14 @@ def test_training_loop_storage_scaling_acting_and_policy_delay(tmp_path, monkeyp
     if "CrossQTestHopper-v0" not in gym.registry:
         gym.register("CrossQTestHopper-v0", entry_point=make_test_hopper)
     monkeypatch.chdir(tmp_path)
-    args = cq.Args(env_id="CrossQTestHopper-v0", total_timesteps=100, learning_starts=40, batch_size=8, actor_hidden=(8, 8), critic_width=8)
+    args = cq.Args(
+        env_id="CrossQTestHopper-v0",
+        total_timesteps=100,
+        learning_starts=40,
+        batch_size=8,
+        actor_hidden=(8, 8),
+        critic_width=8,
+    )
     args.brn_warmup_steps, args.eval_freq, args.eval_episodes, args.checkpoint_freq = 0, 1000, 1, 0
     assert cq.main(args)["status"] == "completed"
 
@@ -478,7 +522,8 @@ def test_training_loop_storage_scaling_acting_and_policy_delay(tmp_path, monkeyp
     for i, (obs, action, next_obs, terminated) in enumerate(stored):
         step = STEPS[next_obs.tobytes()]
         np.testing.assert_array_equal(obs, step["obs"])
-        np.testing.assert_allclose(action, 2 * (step["action"] - 0.0) / (4.0 - 0.0) - 1, atol=1e-6)  # SB3's scale_action
+        # SB3's scale_action
+        np.testing.assert_allclose(action, 2 * (step["action"] - 0.0) / (4.0 - 0.0) - 1, atol=1e-6)
         assert terminated == step["terminated"]
         if i + 1 < len(stored):  # the next transition continues the episode unless it ended
             assert np.array_equal(stored[i + 1][0], next_obs) == (not (step["terminated"] or step["truncated"]))
@@ -505,7 +550,14 @@ def test_main_tunes_alpha_toward_minus_the_action_dim_at_the_actors_rate(tmp_pat
     if "CrossQTestHopper-v0" not in gym.registry:
         gym.register("CrossQTestHopper-v0", entry_point=make_test_hopper)
     monkeypatch.chdir(tmp_path)
-    args = cq.Args(env_id="CrossQTestHopper-v0", total_timesteps=13, learning_starts=10, batch_size=8, actor_hidden=(8, 8), critic_width=8)
+    args = cq.Args(
+        env_id="CrossQTestHopper-v0",
+        total_timesteps=13,
+        learning_starts=10,
+        batch_size=8,
+        actor_hidden=(8, 8),
+        critic_width=8,
+    )
     args.policy_lr, args.q_lr, args.eval_freq, args.eval_episodes, args.checkpoint_freq = 2e-4, 5e-4, 1000, 1, 0
     assert cq.main(args)["status"] == "completed"
     (actor, qf), optimizers, temperature = seen["nets"], seen["optimizers"], seen["temperature"]
@@ -513,7 +565,8 @@ def test_main_tunes_alpha_toward_minus_the_action_dim_at_the_actors_rate(tmp_pat
     for optimizer, params, lr in (
         (optimizers.qf, qf.parameters(), 5e-4),
         (optimizers.actor, actor.parameters(), 2e-4),
-        (optimizers.alpha, [temperature.log_alpha], 2e-4),  # CrossQ (and SB3): the entropy coefficient learns at the actor's rate
+        # CrossQ (and SB3): the entropy coefficient learns at the actor's rate
+        (optimizers.alpha, [temperature.log_alpha], 2e-4),
     ):
         (group,) = optimizer.param_groups
         assert isinstance(optimizer, torch.optim.Adam) and group["lr"] == lr
@@ -547,11 +600,15 @@ def test_brn_warmup_is_batchnorm_bit_for_bit():
         out.square().sum().backward()
         out_ref.square().sum().backward()
         assert torch.equal(x.grad, x_ref.grad)
-        assert torch.equal(layer.running_mean, reference.running_mean) and torch.equal(layer.running_var, reference.running_var)
+        assert torch.equal(layer.running_mean, reference.running_mean) and torch.equal(
+            layer.running_var, reference.running_var
+        )
         # and torch.nn.BatchNorm1d on the usual [B, F] layout
         rows = torch.randn(16, 8) * 2 + 1
         assert torch.allclose(plain_layer(rows.T[None])[0].T, plain(rows), atol=1e-6)
-        assert torch.allclose(plain_layer.running_mean, plain.running_mean) and torch.allclose(plain_layer.running_var, plain.running_var)
+        assert torch.allclose(plain_layer.running_mean, plain.running_mean) and torch.allclose(
+            plain_layer.running_var, plain.running_var
+        )
     assert layer.host_steps == 5 and int(layer.num_batches_tracked) == 5
 
 
@@ -562,7 +619,11 @@ def renorm_reference(x, layer, running_mean, running_var, detach: bool):
     r = (std.detach() if detach else std) / running_std
     d = ((mean.detach() if detach else mean) - running_mean) / running_std
     r, d = r.clamp(1 / layer.rmax, layer.rmax), d.clamp(-layer.dmax, layer.dmax)
-    return ((x - mean[:, None]) / std[:, None] * r[:, None] + d[:, None]) * layer.weight[:, None] + layer.bias[:, None], r, d
+    return (
+        ((x - mean[:, None]) / std[:, None] * r[:, None] + d[:, None]) * layer.weight[:, None] + layer.bias[:, None],
+        r,
+        d,
+    )
 
 
 def test_brn_after_warmup_clips_and_detaches_r_and_d():
@@ -580,7 +641,11 @@ def test_brn_after_warmup_clips_and_detaches_r_and_d():
     leaky, _, _ = renorm_reference(x, layer, old_mean, old_var, detach=False)
     out = layer(x[None])[0]
     assert torch.allclose(out, expected, atol=1e-5)
-    assert torch.all((r[:2] > 1 / 3) & (r[:2] < 3) & (d[:2].abs() < 5)) and torch.all(r[2:4] == 3) and torch.all(d[4:].abs() == 5)
+    assert (
+        torch.all((r[:2] > 1 / 3) & (r[:2] < 3) & (d[:2].abs() < 5))
+        and torch.all(r[2:4] == 3)
+        and torch.all(d[4:].abs() == 5)
+    )
     # r and d are constants for autograd: the gradient matches the detached formula, not the other
     w = torch.randn(6, 32)
     (grad,) = torch.autograd.grad((out * w).sum(), x)
@@ -624,7 +689,9 @@ def test_brn_state_dict_restores_the_warmup_count():
     assert not torch.allclose(out_trained, out_fresh, atol=1e-3)  # still warming up: plain BN
 
 
-def reference_warmup_counts(actor_modes: str, critic_modes: str, critic_updates: int, delay: int) -> list[tuple[str, int, int]]:
+def reference_warmup_counts(
+    actor_modes: str, critic_modes: str, critic_updates: int, delay: int
+) -> list[tuple[str, int, int]]:
     """(update, actor's count, critic's count) after each update of the first `critic_updates` critic updates (and the
     actor updates among them) in the authors' SBX (CrossQ/sbx/sac/sac.py), whose update_mode letters are [Actor-I,
     Actor-II, Critic-I, Critic-II, Critic-III]: a T apply advances a BatchRenorm's `steps` where its batch_stats are
@@ -679,7 +746,8 @@ def test_brn_warmup_counts_updates_as_crossqs_code(actor_modes, critic_modes):
         for name, net in (("actor", m.actor), ("critic", m.qf)):
             counts = {(layer.host_steps, int(layer.num_batches_tracked)) for layer in brn_layers(net)}
             assert counts == {(now[name], now[name])}, (update, name, counts, now)
-    # every T pass took the branch of the reference count at its time: plain BN below --brn-warmup-steps, then renormalizing
+    # every T pass took the branch of the reference count at its time: plain BN below --brn-warmup-steps,
+    # then renormalizing
     assert all(renormalized == (counts[name] >= warmup) for name, renormalized, counts in seen)
     for name in ("actor", "critic"):  # and each network went through its switch within the run
         assert {r for net, r, _ in seen if net == name} == {False, True}, name
@@ -726,7 +794,9 @@ def test_main_counts_the_brn_warmup_in_updates(tmp_path, monkeypatch):
     # bug caught: a training loop whose updates do not advance the warm-up as the update functions do (counts of
     # training forwards in model.pt: 80 for the actor, 80 for the critic, instead of 20 and 60)
     monkeypatch.chdir(tmp_path)
-    args = cq.Args(env_id="Pendulum-v1", total_timesteps=100, learning_starts=40, batch_size=8, actor_hidden=(8,), critic_width=8)
+    args = cq.Args(
+        env_id="Pendulum-v1", total_timesteps=100, learning_starts=40, batch_size=8, actor_hidden=(8,), critic_width=8
+    )
     args.actor_modes, args.critic_modes, args.brn_warmup_steps, args.policy_delay = "TT", "TTT", 10, 3
     args.eval_freq, args.eval_episodes, args.checkpoint_freq, args.save_model = 1000, 1, 0, True
     summary = cq.main(args)
@@ -757,7 +827,9 @@ def test_actor_density_and_log_std_clip_match_crossq():
     torch.manual_seed(1)
     action, log_prob = actor.sample(obs)
     u = (mean + log_std.exp() * noise).double()
-    reference = torch.distributions.Normal(mean.double(), log_std.exp().double()).log_prob(u) - torch.log1p(-torch.tanh(u).square())
+    reference = torch.distributions.Normal(mean.double(), log_std.exp().double()).log_prob(u) - torch.log1p(
+        -torch.tanh(u).square()
+    )
     assert torch.allclose(action, torch.tanh(u).float())  # in [-1, 1] whatever the bounds ([-2, 2] here)
     assert torch.allclose(log_prob.double(), reference.sum(-1), atol=1e-4)
 
@@ -766,7 +838,14 @@ def test_defaults_are_crossq():
     args = cq.Args()
     assert (args.critic_width, args.actor_hidden, args.batch_size) == (2048, (256, 256), 256)
     assert (args.learning_starts, args.buffer_size, args.env_id) == (5000, 1_000_000, "Humanoid-v4")
-    assert (args.policy_lr, args.q_lr, args.adam_beta1, args.policy_delay, args.gamma, args.alpha) == (1e-3, 1e-3, 0.5, 3, 0.99, 1.0)
+    assert (args.policy_lr, args.q_lr, args.adam_beta1, args.policy_delay, args.gamma, args.alpha) == (
+        1e-3,
+        1e-3,
+        0.5,
+        3,
+        0.99,
+        1.0,
+    )
     assert (args.actor_modes, args.critic_modes, args.actor_norm, args.critic_norm) == ("TT", "ETT", "brn", "brn")
     assert not hasattr(args, "tau") and not hasattr(args, "target_norm_stats")
     qf = cq.TwinCritic(FAKE_ENV, 16, cq.norm_config(args, args.critic_norm))
@@ -784,16 +863,41 @@ def test_defaults_are_crossq():
 
 def run_cli(tmp_path: Path, *flags: str) -> subprocess.CompletedProcess:
     env = os.environ | {"MUJOCO_GL": "egl", "OMP_NUM_THREADS": "1"}  # tiny networks: one thread is faster
-    return subprocess.run([sys.executable, str(SCRIPT), *flags], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *flags], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600
+    )
 
 
-TINY = ("--env-id", "Hopper-v4", "--critic-width", "32", "--actor-hidden", "16", "16", "--batch-size", "16", "--learning-starts", "100")
+TINY = (
+    "--env-id",
+    "Hopper-v4",
+    "--critic-width",
+    "32",
+    "--actor-hidden",
+    "16",
+    "16",
+    "--batch-size",
+    "16",
+    "--learning-starts",
+    "100",
+)
 
 
 def test_cli_smoke_hopper(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    flags = ("--total-timesteps", "300", "--log-freq", "50", "--eval-freq", "300", "--eval-episodes", "1", "--brn-warmup-steps", "50")
+    flags = (
+        "--total-timesteps",
+        "300",
+        "--log-freq",
+        "50",
+        "--eval-freq",
+        "300",
+        "--eval-episodes",
+        "1",
+        "--brn-warmup-steps",
+        "50",
+    )
     result = run_cli(tmp_path, *TINY, *flags)
     assert result.returncode == 0, result.stderr
     (run_dir,) = (tmp_path / "runs").iterdir()
@@ -802,7 +906,9 @@ def test_cli_smoke_hopper(tmp_path):
     assert summary["status"] == "completed" and summary["steps"] == 300 and summary["updates"] == 200
     assert math.isfinite(summary["final_eval_return"]) and summary["update_sps"] > 0
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["script"] == "crossq_mabn.py" and config["args"]["critic_width"] == 32 and "torch" in config["versions"]
+    assert (
+        config["script"] == "crossq_mabn.py" and config["args"]["critic_width"] == 32 and "torch" in config["versions"]
+    )
     events = EventAccumulator(str(run_dir))
     events.Reload()
     assert SECTION_6_TAGS <= set(events.Tags()["scalars"])
@@ -815,7 +921,18 @@ def test_cli_smoke_hopper(tmp_path):
 
 
 def test_cli_divergence_ends_cleanly(tmp_path):
-    flags = ("--critic-modes", "TTT", "--q-lr", "1e10", "--policy-lr", "1e10", "--total-timesteps", "400", "--log-freq", "50")
+    flags = (
+        "--critic-modes",
+        "TTT",
+        "--q-lr",
+        "1e10",
+        "--policy-lr",
+        "1e10",
+        "--total-timesteps",
+        "400",
+        "--log-freq",
+        "50",
+    )
     result = run_cli(tmp_path, *TINY, *flags, "--eval-freq", "400", "--eval-episodes", "1")
     assert result.returncode == 3, result.stderr
     assert "diverged at step" in result.stderr and "Traceback" not in result.stderr
@@ -831,7 +948,10 @@ class UnboundedActions(gym.Env):
 
 BAD_INPUT = [
     ({"critic_i_mix_ratio": 2}, "needs --critic-norm bn or brn and Critic-I in T mode"),
-    ({"critic_i_mix_ratio": 2, "critic_modes": "TTT", "critic_norm": "ln"}, "needs --critic-norm bn or brn and Critic-I in T mode"),
+    (
+        {"critic_i_mix_ratio": 2, "critic_modes": "TTT", "critic_norm": "ln"},
+        "needs --critic-norm bn or brn and Critic-I in T mode",
+    ),
     ({"critic_i_mix_ratio": -1}, "--critic-i-mix-ratio must be >= 0"),
     ({"critic_i_mix_ratio": 300, "critic_modes": "TTT"}, "mixes in batch_size // ratio = 0 rows"),
     ({"batch_size": 1}, "--batch-size 1 is too small for brn"),

@@ -96,7 +96,9 @@ def record_norm_forwards(nets: dict[str, nn.Module], norm_type: type) -> dict[st
                 mod._before = (mod.running_mean.clone(), mod.running_var.clone())
 
             def post(mod, inputs, output, store=log[net_name][i]):
-                changed = not (torch.equal(mod._before[0], mod.running_mean) and torch.equal(mod._before[1], mod.running_var))
+                changed = not (
+                    torch.equal(mod._before[0], mod.running_mean) and torch.equal(mod._before[1], mod.running_var)
+                )
                 store.append((mod.training, changed, inputs[0].shape[-1]))
 
             layer.register_forward_pre_hook(pre)
@@ -113,7 +115,11 @@ def expected_modes(name: str, actor_modes: str, critic_modes: str) -> dict[str, 
             "qf": [critic_modes[1], critic_modes[0]],
             "actor": [actor_modes[0]],
         }
-    return {"actor": [actor_modes[1], actor_modes[0]], "qf_target": [critic_modes[2]], "qf": [critic_modes[1], critic_modes[0]]}
+    return {
+        "actor": [actor_modes[1], actor_modes[0]],
+        "qf_target": [critic_modes[2]],
+        "qf": [critic_modes[1], critic_modes[0]],
+    }
 
 
 @pytest.mark.parametrize("name", ["ddpg", "sac"])
@@ -130,7 +136,9 @@ def test_every_step_runs_in_its_mode(name, actor_modes, critic_modes):
         assert log[net_name], f"{net_name} has no norm layer"
         for layer_log in log[net_name]:
             assert [t for t, _, _ in layer_log] == [x == "T" for x in letters], (net_name, layer_log)
-            assert [c for _, c, _ in layer_log] == [x == "T" for x in letters], f"{net_name}: running stats must move exactly in T passes"
+            assert [c for _, c, _ in layer_log] == [x == "T" for x in letters], (
+                f"{net_name}: running stats must move exactly in T passes"
+            )
 
 
 @pytest.mark.parametrize("actor_modes", ACTOR_MODES)
@@ -157,7 +165,9 @@ def test_sac_crossq_style_every_step_runs_in_its_mode(actor_modes, critic_modes)
     for net_name, passes in expected.items():
         for layer_log in log[net_name]:
             assert [(t, n) for t, _, n in layer_log] == [(x == "T", n) for x, n in passes], (net_name, layer_log)
-            assert [c for _, c, _ in layer_log] == [x == "T" for x, _ in passes], f"{net_name}: running stats must move exactly in T passes"
+            assert [c for _, c, _ in layer_log] == [x == "T" for x, _ in passes], (
+                f"{net_name}: running stats must move exactly in T passes"
+            )
 
 
 class RecordSteps(gym.Wrapper):
@@ -199,7 +209,9 @@ def test_acting_and_evaluation_leave_running_stats_alone(name, critic_i):
     actor, qf = nets["actor"], nets["qf"]
     before = snapshot(actor) | snapshot(qf)
     cpu = torch.device("cpu")
-    result = m.evaluate(actor, qf, env, args, cpu) if name == "ddpg" else m.evaluate(actor, env, args.eval_episodes, cpu)
+    result = (
+        m.evaluate(actor, qf, env, args, cpu) if name == "ddpg" else m.evaluate(actor, env, args.eval_episodes, cpu)
+    )
     after = snapshot(actor) | snapshot(qf)
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert math.isfinite(result["eval/episodic_return"]) and env.episode_ends == [20, 40]
@@ -214,7 +226,9 @@ def test_acting_and_evaluation_leave_running_stats_alone(name, critic_i):
     assert reference is not None and reference.shape == (B, 4)
     with torch.no_grad():
         if critic_i == "T":
-            q = mlp_by_hand(qf.net, torch.cat([reference, x]), "T", reference_rows=len(reference))[:, len(reference) :, 0]
+            q = mlp_by_hand(qf.net, torch.cat([reference, x]), "T", reference_rows=len(reference))[
+                :, len(reference) :, 0
+            ]
         else:
             q = mlp_by_hand(qf.net, x, "E")[..., 0]
     q = q.min(0).values.numpy()  # DDPG's one critic: itself
@@ -328,7 +342,9 @@ def test_batch_renorm_after_warmup_clips_and_detaches_r_and_d():
     torch.testing.assert_close(brn.running_mean, 0.01 * mean)
     torch.testing.assert_close(brn.running_var, 0.99 + 0.01 * x.detach().var((0, 2), unbiased=True))
     brn.eval()
-    torch.testing.assert_close(brn(x).detach(), (x.detach() - brn.running_mean[:, None]) / (brn.running_var[:, None] + 1e-3).sqrt())
+    torch.testing.assert_close(
+        brn(x).detach(), (x.detach() - brn.running_mean[:, None]) / (brn.running_var[:, None] + 1e-3).sqrt()
+    )
 
 
 def test_batch_renorm_state_dict_restores_warmup_count():
@@ -347,7 +363,15 @@ def test_layer_norm_and_placements():
     after = sac.MLP(3, (4, 4), 1, sac.NormConfig("bn", "after-linear"))
     before = sac.MLP(3, (4, 4), 1, sac.NormConfig("bn", "before-linear"))
     kinds = lambda mlp: [type(mod).__name__ for mod in mlp.net]  # noqa: E731
-    assert kinds(after) == ["EnsembleLinear", "MemberBatchNorm", "ReLU", "EnsembleLinear", "MemberBatchNorm", "ReLU", "EnsembleLinear"]
+    assert kinds(after) == [
+        "EnsembleLinear",
+        "MemberBatchNorm",
+        "ReLU",
+        "EnsembleLinear",
+        "MemberBatchNorm",
+        "ReLU",
+        "EnsembleLinear",
+    ]
     assert kinds(before) == ["MemberBatchNorm", "EnsembleLinear", "ReLU"] * 2 + ["MemberBatchNorm", "EnsembleLinear"]
     assert before.net[0].num_features == 3  # the network input is normalized too
 
@@ -415,7 +439,18 @@ SMOKE = {
 
 @pytest.mark.parametrize("script", ["ddpg_mabn.py", "sac_mabn.py"])
 def test_smoke_cli_run(script, tmp_path):
-    tiny = ["--total-timesteps", "400", "--learning-starts", "200", "--batch-size", "16", "--eval-freq", "200", "--eval-episodes", "1"]
+    tiny = [
+        "--total-timesteps",
+        "400",
+        "--learning-starts",
+        "200",
+        "--batch-size",
+        "16",
+        "--eval-freq",
+        "200",
+        "--eval-episodes",
+        "1",
+    ]
     tiny += ["--log-freq", "50", "--actor-hidden", "32", "32", "--critic-hidden", "32", "32", "--save-model"]
     proc = run_cli(script, *tiny, *SMOKE[script], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -439,7 +474,18 @@ def test_smoke_cli_run(script, tmp_path):
 
 def test_divergence_ends_the_run_cleanly(tmp_path):
     flags = ["--env-id", "Pendulum-v1", "--total-timesteps", "600", "--learning-starts", "100", "--batch-size", "16"]
-    flags += ["--optimizer", "sgd", "--learning-rate", "1e30", "--log-freq", "10", "--critic-norm", "none", "--actor-norm", "none"]
+    flags += [
+        "--optimizer",
+        "sgd",
+        "--learning-rate",
+        "1e30",
+        "--log-freq",
+        "10",
+        "--critic-norm",
+        "none",
+        "--actor-norm",
+        "none",
+    ]
     proc = run_cli("ddpg_mabn.py", *flags, cwd=tmp_path)
     assert proc.returncode == 3, proc.stderr[-2000:]
     assert "diverged at step" in proc.stderr
@@ -459,7 +505,9 @@ def test_truncated_steps_store_the_real_next_observation(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sac, "ReplayBuffer", RecordingBuffer)
     gym.register("ShortPendulum-v0", entry_point="gymnasium.envs.classic_control:PendulumEnv", max_episode_steps=7)
-    args = tiny_args("sac", env_id="ShortPendulum-v0", total_timesteps=30, learning_starts=20, eval_freq=1000, eval_episodes=1)
+    args = tiny_args(
+        "sac", env_id="ShortPendulum-v0", total_timesteps=30, learning_starts=20, eval_freq=1000, eval_episodes=1
+    )
     sac.main(args)
     for t in range(len(stored) - 1):
         obs, next_obs, terminated = stored[t]
@@ -477,12 +525,21 @@ def test_same_seed_same_numbers(name, tmp_path, monkeypatch):
     for i in range(2):
         monkeypatch.chdir(tmp_path / str(i) if (tmp_path / str(i)).mkdir() is None else None)
         args = tiny_args(
-            name, total_timesteps=300, learning_starts=100, eval_freq=150, eval_episodes=1, log_freq=20, torch_deterministic=True
+            name,
+            total_timesteps=300,
+            learning_starts=100,
+            eval_freq=150,
+            eval_episodes=1,
+            log_freq=20,
+            torch_deterministic=True,
         )
         summary = m.main(args)
         tags = scalar_tags(tmp_path / str(i) / summary["run_dir"])
         results.append(
-            (summary["final_eval_return"], {k: v for k, v in tags.items() if k.startswith(("losses/", "eval/", "diagnostics/"))})
+            (
+                summary["final_eval_return"],
+                {k: v for k, v in tags.items() if k.startswith(("losses/", "eval/", "diagnostics/"))},
+            )
         )
     assert results[0] == results[1]
     assert len(results[0][1]["losses/qf_loss"]) >= 10

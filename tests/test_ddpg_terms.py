@@ -28,7 +28,11 @@ def mlp(net, x: torch.Tensor, letter: str, reference: torch.Tensor | None = None
     h = x if reference is None else torch.cat([reference, x])
     for layer in net.net:
         if hasattr(layer, "running_mean"):
-            mean, var = (h[:n].mean(0), h[:n].var(0, unbiased=False)) if letter == "T" else (layer.running_mean, layer.running_var)
+            mean, var = (
+                (h[:n].mean(0), h[:n].var(0, unbiased=False))
+                if letter == "T"
+                else (layer.running_mean, layer.running_var)
+            )
             h = (h - mean) / torch.sqrt(var + layer.eps) * layer.weight + layer.bias
         elif hasattr(layer, "weight"):
             h = h @ layer.weight[0].T + layer.bias[0, :, 0]
@@ -69,7 +73,9 @@ def perturbed_copy(net, seed):
             p.add_(0.3 * torch.randn(p.shape, generator=g))
         for name, b in target.named_buffers():
             if "running" in name:
-                b.mul_(0.5 + torch.rand(b.shape, generator=g)) if "var" in name else b.add_(torch.randn(b.shape, generator=g))
+                b.mul_(0.5 + torch.rand(b.shape, generator=g)) if "var" in name else b.add_(
+                    torch.randn(b.shape, generator=g)
+                )
     target.requires_grad_(False)
     return target
 
@@ -87,12 +93,20 @@ def batch(seed=0, n=B):
 
 def update_steps(args, actor, qf, actor_target=None, qf_target=None, actor_optimizer=None, q_optimizer=None):
     """The script's update_critic(data) and update_actor(data, buffer_x) on these networks and optimizers, as main builds them."""
-    return ddpg.update_steps(ddpg.Nets(actor, actor_target, qf, qf_target), ddpg.Optimizers(actor_optimizer, q_optimizer), args)
+    return ddpg.update_steps(
+        ddpg.Nets(actor, actor_target, qf, qf_target), ddpg.Optimizers(actor_optimizer, q_optimizer), args
+    )
 
 
 @pytest.mark.parametrize(
     "actor_modes, critic_modes, perturb",
-    [("TT", "ETT", "both"), ("EE", "EEE", "both"), ("TE", "TET", "both"), ("TT", "ETT", "actor_target"), ("TT", "ETT", "qf_target")],
+    [
+        ("TT", "ETT", "both"),
+        ("EE", "EEE", "both"),
+        ("TE", "TET", "both"),
+        ("TT", "ETT", "actor_target"),
+        ("TT", "ETT", "qf_target"),
+    ],
 )
 def test_critic_target_and_loss(actor_modes, critic_modes, perturb):
     # bugs caught: gamma hard-coded (0.99 instead of --gamma), the (1 - terminated) mask dropped or applied to
@@ -110,7 +124,9 @@ def test_critic_target_and_loss(actor_modes, critic_modes, perturb):
     grads = torch.autograd.grad(loss, list(qf.parameters()))
     before = [p.detach().clone() for p in qf.parameters()]
     args.optimizer = "sgd"
-    update_critic, _ = update_steps(args, actor, qf, actor_target, qf_target, q_optimizer=ddpg.make_optimizer(qf.parameters(), args, 0.1))
+    update_critic, _ = update_steps(
+        args, actor, qf, actor_target, qf_target, q_optimizer=ddpg.make_optimizer(qf.parameters(), args, 0.1)
+    )
     metrics = update_critic(data)
     torch.testing.assert_close(metrics["losses/qf_loss"], loss.detach())
     torch.testing.assert_close(metrics["losses/qf_values"], q2.detach().mean())
@@ -133,7 +149,9 @@ def test_target_policy_smoothing_noises_critic_iii_action_only():
     assert (noise.abs() == 0.6).any() and (noisy.abs() == 2.0).any()  # the batch exercises both clips
     loss = (q(qf, data.obs, data.actions, "T") - y).square().mean()
     torch.manual_seed(5)
-    update_critic, _ = update_steps(args, actor, qf, actor_target, qf_target, q_optimizer=ddpg.make_optimizer(qf.parameters(), args, 0.0))
+    update_critic, _ = update_steps(
+        args, actor, qf, actor_target, qf_target, q_optimizer=ddpg.make_optimizer(qf.parameters(), args, 0.0)
+    )
     metrics = update_critic(data)
     torch.testing.assert_close(metrics["losses/qf_loss"], loss.detach())
 
@@ -158,7 +176,9 @@ def test_actor_loss_critic_i_batch_and_action_diagnostics(critic_modes, mix_rows
         torch.testing.assert_close(p.detach(), old - 0.1 * g)
     a_c, a_b = actions.detach().numpy(), data.actions.numpy()
     np.testing.assert_allclose(metrics["diagnostics/a_mean_diff"], np.linalg.norm(a_c.mean(0) - a_b.mean(0)), rtol=1e-5)
-    np.testing.assert_allclose(metrics["diagnostics/a_var_diff"], np.linalg.norm(a_c.var(0, ddof=1) - a_b.var(0, ddof=1)), rtol=1e-5)
+    np.testing.assert_allclose(
+        metrics["diagnostics/a_var_diff"], np.linalg.norm(a_c.var(0, ddof=1) - a_b.var(0, ddof=1)), rtol=1e-5
+    )
     torch.testing.assert_close(qf.critic_i_batch, torch.cat([obs, actions], 1).detach())
 
 
@@ -307,7 +327,13 @@ def test_tt_moves_the_online_actor_statistics_and_et_warns_that_nothing_does(spi
     assert not torch.equal(trained["actor"]["net.net.1.running_mean"], torch.zeros(8))  # TT: Actor-I moves them
     monkeypatch.chdir(tmp_path)
     args = ddpg.Args(env_id="Pendulum-v1", actor_hidden=(8, 8), critic_hidden=(8, 8), batch_size=B, total_timesteps=30)
-    args.learning_starts, args.eval_freq, args.eval_episodes, args.save_model, args.actor_modes = 20, 1000, 1, True, "ET"
+    args.learning_starts, args.eval_freq, args.eval_episodes, args.save_model, args.actor_modes = (
+        20,
+        1000,
+        1,
+        True,
+        "ET",
+    )
     summary = ddpg.main(args)
     err = capsys.readouterr().err
     assert "warning: with --actor-modes ET no pass updates the online actor's running statistics" in err
@@ -369,8 +395,20 @@ def noisy_run(tmp_path_factory):
     threads = torch.get_num_threads()  # a module fixture runs before conftest's one-thread fixture
     torch.set_num_threads(1)
     SENT.clear()
-    args = ddpg.Args(env_id="DdpgTermsShiftedPendulum-v0", actor_hidden=(8, 8), critic_hidden=(8, 8), batch_size=B, total_timesteps=50)
-    args.learning_starts, args.exploration_noise, args.learning_rate, args.eval_freq, args.eval_episodes = 10, 1.0, 7e-4, 1000, 1
+    args = ddpg.Args(
+        env_id="DdpgTermsShiftedPendulum-v0",
+        actor_hidden=(8, 8),
+        critic_hidden=(8, 8),
+        batch_size=B,
+        total_timesteps=50,
+    )
+    args.learning_starts, args.exploration_noise, args.learning_rate, args.eval_freq, args.eval_episodes = (
+        10,
+        1.0,
+        7e-4,
+        1000,
+        1,
+    )
     summary = ddpg.main(args)
     mp.undo()
     torch.set_num_threads(threads)
@@ -391,7 +429,8 @@ def test_loop_acts_with_gaussian_noise_in_action_scale_units_clipped_to_the_boun
         with torch.random.fork_rng():
             torch.set_rng_state(rng)
             noise = torch.randn(mu.shape)
-        expected.append(torch.clamp(mu + (3.0 - -1.0) / 2 * 1.0 * noise, -1.0, 3.0).numpy())  # std: scale * --exploration-noise
+        # std: scale * --exploration-noise
+        expected.append(torch.clamp(mu + (3.0 - -1.0) / 2 * 1.0 * noise, -1.0, 3.0).numpy())
     expected = np.array(expected)
     np.testing.assert_allclose(np.array(stored[10:]), expected, rtol=1e-6)  # stored as taken ...
     np.testing.assert_allclose(np.array(sent[10:]), expected, rtol=1e-6)  # ... and sent to the env
@@ -428,7 +467,13 @@ class EndsEnv(gym.Env):
 
     def step(self, action):
         self.t += 1
-        return np.array([self.t, self.episode], np.float32), 0.1 * self.t, self.episode % 2 == 0 and self.t == 4, False, {}
+        return (
+            np.array([self.t, self.episode], np.float32),
+            0.1 * self.t,
+            self.episode % 2 == 0 and self.t == 4,
+            False,
+            {},
+        )
 
 
 def test_loop_stores_truncated_steps_as_bootstrapping_and_terminated_ones_as_terminal(tmp_path, monkeypatch):
@@ -464,7 +509,9 @@ def test_maze_coverage_goes_on_after_resume(tmp_path, monkeypatch):
     # bug caught (item 4): the maze's visited grid left out of the checkpoint (or not restored), so a resumed run's
     # coverage restarts from the reset cell
     monkeypatch.chdir(tmp_path)
-    tiny = dict(env_id="Maze-v0", actor_hidden=(8,), critic_hidden=(8,), batch_size=B, learning_starts=100, eval_freq=150)
+    tiny = dict(
+        env_id="Maze-v0", actor_hidden=(8,), critic_hidden=(8,), batch_size=B, learning_starts=100, eval_freq=150
+    )
     tiny |= dict(eval_episodes=1, checkpoint_freq=300)
     first = ddpg.main(ddpg.Args(**tiny, total_timesteps=300))
     ckpt_path = os.path.join(first["run_dir"], "checkpoints", "step_300.pt")
@@ -472,7 +519,9 @@ def test_maze_coverage_goes_on_after_resume(tmp_path, monkeypatch):
     coverage_300 = dict(scalar_tags(first["run_dir"])["diagnostics/coverage"])[299]
     assert coverage_300 == pytest.approx(saved.sum().item() / ddpg.MazeEnv().free_fine.sum(), abs=1e-6)
     resumed = ddpg.main(ddpg.Args(resume=first["run_dir"], total_timesteps=450))
-    after = torch.load(os.path.join(first["run_dir"], "checkpoints", "step_450.pt"), weights_only=False)["objects"]["maze"]
+    after = torch.load(os.path.join(first["run_dir"], "checkpoints", "step_450.pt"), weights_only=False)["objects"][
+        "maze"
+    ]
     assert torch.all(after["visited"] | ~saved)  # every cell visited before the checkpoint is still counted
     coverage = dict(scalar_tags(resumed["run_dir"])["diagnostics/coverage"])
     # an uninterrupted run of the same seed: the same up to the checkpoint, then another episode from the reset

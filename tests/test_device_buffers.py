@@ -219,9 +219,11 @@ def test_sdsac_tensor_buffer_draws_the_previous_buffers_batches(size):
     rb, frames, first, transitions = fill_sd(size)
     (lo, hi), ref = sd_reference(frames, first, transitions, size)
     assert (rb.lo, rb.hi) == (lo, hi) and hi - lo > 8
-    assert any(d[4] == 0 for d in ref.values()) and any(d[4] > GAMMA**SD_NSTEP + 1e-6 for d in ref.values())  # cut short by a truncation
+    # cut short by a truncation
+    assert any(d[4] == 0 for d in ref.values()) and any(d[4] > GAMMA**SD_NSTEP + 1e-6 for d in ref.values())
     torch.manual_seed(5)
-    draws = [torch.randint(lo, hi, (n,)) for n in (64, 5)]  # what the previous buffer drew: k, then trans_slot[k % size]
+    # what the previous buffer drew: k, then trans_slot[k % size]
+    draws = [torch.randint(lo, hi, (n,)) for n in (64, 5)]
     torch.manual_seed(5)
     for k in draws:  # two batches: the RNG goes on as the previous buffer's did
         assert_sd_batch(rb.sample(len(k)), ref, [transitions[i][0] for i in k.tolist()])

@@ -55,7 +55,9 @@ def tiny_batch(drq, n=8):
 def tiny_setup(drq, args):
     torch.manual_seed(0)
     nets = drq.make_nets(OBS_SHAPE, ACT_DIM, args, torch.device("cpu"))
-    optimizers = drq.Optimizers(*(torch.optim.Adam(getattr(nets, name).parameters(), lr=1e-3) for name in drq.Optimizers._fields))
+    optimizers = drq.Optimizers(
+        *(torch.optim.Adam(getattr(nets, name).parameters(), lr=1e-3) for name in drq.Optimizers._fields)
+    )
     return nets, optimizers
 
 
@@ -92,7 +94,14 @@ def record_passes(drq, nets):
 @pytest.mark.parametrize("norm", ["bn", "brn"])
 def test_every_mode_combination_runs_each_step_in_its_mode(drq, norm):
     for actor_modes, critic_modes in itertools.product(drq.ActorModes.__args__, drq.CriticModes.__args__):
-        args = tiny_args(drq, actor_modes=actor_modes, critic_modes=critic_modes, actor_norm=norm, critic_norm=norm, brn_warmup_steps=0)
+        args = tiny_args(
+            drq,
+            actor_modes=actor_modes,
+            critic_modes=critic_modes,
+            actor_norm=norm,
+            critic_norm=norm,
+            brn_warmup_steps=0,
+        )
         nets, optimizers = tiny_setup(drq, args)
         log, handles = record_passes(drq, nets)
         one_update(drq, tiny_batch(drq), None, nets, 0.5, optimizers, args)
@@ -184,7 +193,14 @@ GAMMA, NSTEP, STACK = 0.9, 3, 3
 
 def make_episodes():
     """(length, ends_by_termination, still_open) of a hand-made sequence of episodes."""
-    return [(5, False, False), (2, True, False), (1, False, False), (6, False, False), (4, True, False), (3, False, True)]
+    return [
+        (5, False, False),
+        (2, True, False),
+        (1, False, False),
+        (6, False, False),
+        (4, True, False),
+        (3, False, True),
+    ]
 
 
 def fill(drq, capacity):
@@ -272,7 +288,12 @@ def test_random_shift_is_a_per_sample_integer_shift(drq):
     padded = torch.nn.functional.pad(img, (4, 4, 4, 4), mode="replicate")
     shifts = []
     for i in range(n):
-        found = [(dy, dx) for dy in range(9) for dx in range(9) if torch.equal(out[i], padded[i, :, dy : dy + h, dx : dx + h])]
+        found = [
+            (dy, dx)
+            for dy in range(9)
+            for dx in range(9)
+            if torch.equal(out[i], padded[i, :, dy : dy + h, dx : dx + h])
+        ]
         assert len(found) == 1  # exactly one integer crop of the replicate-padded image
         shifts.append(found[0])
     assert len(set(shifts)) > 10  # drawn per sample
@@ -351,7 +372,8 @@ def test_schedules(drq):
         (dict(stddev_schedule="-0.2"), "not a DrQ-v2 schedule"),
         (dict(stddev_schedule="step_linear(1.0,0.5,100,-0.1,100)"), "not a DrQ-v2 schedule"),
         (dict(learning_starts=5000, total_timesteps=4000), "must be below --total-timesteps"),
-        # bug caught: a first update before any complete n-step window (a RuntimeError traceback after the run dir exists)
+        # bug caught: a first update before any complete n-step window (a RuntimeError traceback after the
+        # run dir exists)
         (dict(learning_starts=4, action_repeat=2, n_step=3), "fewer than --n-step 3"),
         (dict(critic_i_mix_ratio=2), "needs --critic-norm bn or brn and Critic-I in T mode"),
         (dict(critic_i_mix_ratio=-1), "--critic-i-mix-ratio must be >= 0"),
@@ -418,7 +440,9 @@ def test_cli_refuses_out_of_range_flags_in_one_sentence_before_making_a_run(tmp_
 
 def run_cli(tmp_path, *flags, gl="egl"):
     env = os.environ | {"MUJOCO_GL": gl, "OMP_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, str(SCRIPT), *flags], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), *flags], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+    )
 
 
 def test_cli_refuses_a_missing_gl_backend_in_one_sentence(tmp_path):
@@ -452,9 +476,9 @@ def test_cli_smoke_cartpole(tmp_path):
 
 
 class FakePixelEnv:
-    """PixelEnv's interface on random 16x16 frames, no rendering: episodes of `lengths` agent steps (in turn) that end by
-    termination (discount 0) or truncation (discount 1, a time limit), with reward 0.1 * t + episode. It keeps what the
-    agent saw and did: the observation each action was taken on, the actions, and an event log."""
+    """PixelEnv's interface on random 16x16 frames, no rendering: episodes of `lengths` agent steps (in turn) that end
+    by termination (discount 0) or truncation (discount 1, a time limit), with reward 0.1 * t + episode. It keeps what
+    the agent saw and did: the observation each action was taken on, the actions, and an event log."""
 
     def __init__(self, lengths=(12,), terminate=(True,)):
         self.lengths, self.terminate = lengths, terminate
@@ -494,7 +518,8 @@ def test_evaluation_runs_in_eval_mode_and_moves_no_statistic(drq):
     args = tiny_args(drq, critic_modes="TTT", encoder_norm="bn", eval_episodes=2)
     nets, optimizers = tiny_setup(drq, args)
     result = drq.evaluate(nets, FakePixelEnv(), args, torch.device("cpu"))
-    assert result["eval/episodic_return"] == pytest.approx(sum(0.1 * t for t in range(1, 13)) + 6)  # episodes 0 and 1: +0, +12
+    # episodes 0 and 1: +0, +12
+    assert result["eval/episodic_return"] == pytest.approx(sum(0.1 * t for t in range(1, 13)) + 6)
     assert "diagnostics/q_bias_mean" not in result
     one_update(drq, tiny_batch(drq), None, nets, 0.5, optimizers, args)
     for net in nets:
@@ -574,7 +599,9 @@ def test_critic_target_and_loss_against_an_independent_computation(drq, actor_mo
 
 
 @pytest.mark.parametrize("critic_modes, mix_ratio", [("TTT", 2), ("ETT", 0)])
-def test_actor_loss_and_action_diagnostics_against_an_independent_computation(drq, monkeypatch, critic_modes, mix_ratio):
+def test_actor_loss_and_action_diagnostics_against_an_independent_computation(
+    drq, monkeypatch, critic_modes, mix_ratio
+):
     # bugs caught: the actor loss over the mixed-in buffer rows too, +Q or Q1 alone instead of -min Q, Actor-I noise not
     # clipped, a_mean_diff / a_var_diff over the policy's actions only (not Critic-I's whole batch), the Q-bias batch
     # (critic_i_batch) not the heads' input of this Critic-I pass
@@ -621,7 +648,9 @@ def test_update_steps_the_encoder_by_the_critic_loss_only_and_the_target_critic_
     nets, _ = tiny_setup(drq, args)
     perturb(nets.critic_target)
     lr = 0.1
-    optimizers = drq.Optimizers(*(torch.optim.SGD(getattr(nets, name).parameters(), lr=lr) for name in drq.Optimizers._fields))
+    optimizers = drq.Optimizers(
+        *(torch.optim.SGD(getattr(nets, name).parameters(), lr=lr) for name in drq.Optimizers._fields)
+    )
     data = tiny_batch(drq)._replace(discounts=DISCOUNTS.clone())
     encoder, actor, critic, target = (copy.deepcopy(n) for n in nets)
 
@@ -641,7 +670,9 @@ def test_update_steps_the_encoder_by_the_critic_loss_only_and_the_target_critic_
     old = dict(target.named_parameters()) | dict(target.named_buffers())
     for name, t in list(nets.critic_target.named_parameters()) + list(nets.critic_target.named_buffers()):
         if t.is_floating_point():
-            torch.testing.assert_close(t, old[name].detach() + 0.25 * (online[name].detach() - old[name].detach()), msg=name)
+            torch.testing.assert_close(
+                t, old[name].detach() + 0.25 * (online[name].detach() - old[name].detach()), msg=name
+            )
     assert any(name.startswith("trunk") for name, _ in nets.critic_target.named_parameters())
 
 
@@ -663,8 +694,9 @@ def test_noisy_action_clips_the_noise_and_keeps_a_straight_through_gradient(drq)
 
 
 def q_from_captured_batch_stats(drq, critic, reference, x):
-    """min_k Q_k(x) with each batch norm of the heads normalizing by the statistics a T pass on `reference` has, captured
-    by hooks as the authors' cal_est_bias captures them, then applied as running statistics in eval mode (on a copy)."""
+    """min_k Q_k(x) with each batch norm of the heads normalizing by the statistics a T pass on `reference`
+    has, captured by hooks as the authors' cal_est_bias captures them, then applied as running statistics in
+    eval mode (on a copy)."""
     heads = copy.deepcopy(critic.heads)
     layers, stats = norm_layers(drq, heads), {}
 
@@ -689,8 +721,8 @@ def q_from_captured_batch_stats(drq, critic, reference, x):
 def test_q_bias_over_every_state_with_critic_is_statistics_and_shifted_frames(drq, monkeypatch, critic_i):
     # bugs caught: Q taken with the evaluation states' own batch statistics (or the running ones while Critic-I is T, or
     # the last batch's while it is E), the evaluation frames not randomly shifted as the authors' cal_est_bias shifts
-    # them (or shifted twice), states dropped (the old rule kept none of a 125-step truncated episode, as reach_duplo's),
-    # returns not summed to the episode's end
+    # them (or shifted twice), states dropped (the old rule kept none of a 125-step truncated episode, as
+    # reach_duplo's), returns not summed to the episode's end
     args = tiny_args(drq, critic_modes=critic_i + "TT", gamma=GAMMA_TEST, eval_episodes=2)
     nets, optimizers = tiny_setup(drq, args)
     one_update(drq, tiny_batch(drq), None, nets, 0.5, optimizers, args)  # a Critic-I pass: its batch is kept
@@ -711,7 +743,9 @@ def test_q_bias_over_every_state_with_critic_is_statistics_and_shifted_frames(dr
     assert torch.equal(torch.cat([o for o, _ in shifted]), seen)  # each state the actor acted on, shifted once
     encoder, critic = copy.deepcopy(nets.encoder).eval(), copy.deepcopy(nets.critic)
     with torch.no_grad():
-        x = torch.cat([critic.trunk(encoder(torch.cat([s for _, s in shifted]))), torch.from_numpy(np.stack(env.actions))], 1)
+        x = torch.cat(
+            [critic.trunk(encoder(torch.cat([s for _, s in shifted]))), torch.from_numpy(np.stack(env.actions))], 1
+        )
     if critic_i == "T":
         q = q_from_captured_batch_stats(drq, critic, nets.critic.critic_i_batch, x)
     else:
@@ -768,7 +802,9 @@ def loop(drq, monkeypatch, tmp_path):
     monkeypatch.setattr(LoopEnv, "hook", None)
 
     def loop_args(**kw):
-        base = dict(total_timesteps=40, learning_starts=8, action_repeat=2, buffer_size=200, eval_freq=1000, eval_episodes=1)
+        base = dict(
+            total_timesteps=40, learning_starts=8, action_repeat=2, buffer_size=200, eval_freq=1000, eval_episodes=1
+        )
         return tiny_args(drq, **(base | dict(log_freq=8, checkpoint_freq=0, batch_size=4) | kw))
 
     return loop_args
@@ -798,7 +834,8 @@ def test_loop_reads_the_stddev_schedule_in_agent_steps_and_moves_the_target_afte
     monkeypatch.setattr(drq, "update_target", update_target)
     summary = drq.main(loop(stddev_schedule="linear(1.0,0.1,40)", tau=0.05))
     assert summary["status"] == "completed" and summary["updates"] == len(seen) == len(targets) == 8
-    assert [step for step, _ in seen] == list(range(4, 20, 2))  # agent steps 4, 6, ..., 18: after 8 seed frames, every 2
+    # agent steps 4, 6, ..., 18: after 8 seed frames, every 2
+    assert [step for step, _ in seen] == list(range(4, 20, 2))
     assert [std for _, std in seen] == pytest.approx([1.0 - 0.9 * step / 40 for step, _ in seen])
     assert targets == [0.05] * 8
 
@@ -871,7 +908,9 @@ def test_loop_acts_on_the_unshifted_frame_with_unclipped_noise_of_the_schedules_
     def make_nets(*args):
         nets = real_make_nets(*args)
         # acting (and, after the last step, evaluating) runs the networks on one frame; the noise follows the actor
-        nets.encoder.register_forward_pre_hook(lambda mod, inp: seen.append(inp[0].clone()) if len(inp[0]) == 1 else None)
+        nets.encoder.register_forward_pre_hook(
+            lambda mod, inp: seen.append(inp[0].clone()) if len(inp[0]) == 1 else None
+        )
         nets.actor.register_forward_hook(
             lambda mod, inp, out: acted.append((out.clone(), torch.get_rng_state())) if len(out) == 1 else None
         )
@@ -931,7 +970,9 @@ def test_sigterm_during_evaluation_stops_at_the_episode_boundary_and_the_resumed
     train, evaluation = LoopEnv.made
     assert first["status"] == "interrupted" and first["steps"] == 16
     # the episode in progress played to its end, and no other started
-    assert sum(e[0] == "reset" for e in evaluation.log) == 1 and evaluation.log[-1][0] == "step" and evaluation.log[-1][3]
+    assert (
+        sum(e[0] == "reset" for e in evaluation.log) == 1 and evaluation.log[-1][0] == "step" and evaluation.log[-1][3]
+    )
     run_dir = Path(first["run_dir"])
     ckpt = torch.load(run_dir / "checkpoints" / "step_16.pt", weights_only=False)
     assert ckpt["loop"]["eval_due"] is True
@@ -974,7 +1015,9 @@ def test_pixel_env_frames_actions_and_the_rng_a_checkpoint_saves(drq, env_id, mo
     action = np.linspace(-1, 1, env.act_dim).astype(np.float32)
     obs, reward, discount, last = env.step(action)
     spec = env.env.action_spec()
-    assert len(steps) == 3 and all(np.allclose(a, spec.minimum + (action + 1) / 2 * (spec.maximum - spec.minimum)) for a, _ in steps[1:])
+    assert len(steps) == 3 and all(
+        np.allclose(a, spec.minimum + (action + 1) / 2 * (spec.maximum - spec.minimum)) for a, _ in steps[1:]
+    )
     assert reward == pytest.approx(steps[1][1].reward + steps[2][1].reward) and discount == 1.0 and not last
     assert np.array_equal(obs, np.concatenate([first, first, frame(steps[-1][1])]))
     # a new episode differs; the saved RNG state, restored, draws the first one again
@@ -986,8 +1029,8 @@ def test_pixel_env_frames_actions_and_the_rng_a_checkpoint_saves(drq, env_id, mo
 def reused_envs(pixel_env, eval_steps: int):
     """A PixelEnv factory for main() that builds each env once and hands it to later runs too (building and first
     resetting a composer task takes seconds), and gives the evaluation env (main seeds it with --seed + 10000) episodes
-    of `eval_steps` agent steps, a time limit as the task's own: an evaluation plays whole episodes, and rendering is the
-    slow part on a CPU. Returns the factory and the envs it built (close them at the end)."""
+    of `eval_steps` agent steps, a time limit as the task's own: an evaluation plays whole episodes, and rendering is
+    the slow part on a CPU. Returns the factory and the envs it built (close them at the end)."""
     built = {}
 
     def make(env_id, seed, frame_stack, action_repeat):
@@ -1011,7 +1054,9 @@ def test_checkpoint_and_resume_on_quadruped_and_the_composer_task(drq, env_id, m
     monkeypatch.chdir(tmp_path)
     make, built = reused_envs(drq.PixelEnv, 2)
     monkeypatch.setattr(drq, "PixelEnv", make)
-    flags = dict(env_id=env_id, action_repeat=1, learning_starts=2, batch_size=2, n_step=1, buffer_size=50, eval_episodes=1)
+    flags = dict(
+        env_id=env_id, action_repeat=1, learning_starts=2, batch_size=2, n_step=1, buffer_size=50, eval_episodes=1
+    )
     flags |= dict(feature_dim=4, actor_hidden=(8,), critic_hidden=(8,))
     first = drq.main(drq.Args(**flags, total_timesteps=4, checkpoint_freq=2, eval_freq=100, log_freq=1))
     assert first["status"] == "completed" and first["updates"] == 1

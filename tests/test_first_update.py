@@ -42,14 +42,24 @@ def hook_count(m, monkeypatch) -> dict:
                 for name, net in named.items():
                     bns = [x for x in net.modules() if isinstance(x, nn.modules.batchnorm._BatchNorm)]
                     for i, bn in enumerate(bns):
-                        hooks.append(bn.register_forward_hook(lambda mod, inp, out, name=name, i=i: calls.append((name, i, mod.training))))
-                before = {name: [b.clone() for b in net.buffers() if b.is_floating_point()] for name, net in named.items()}
+                        hooks.append(
+                            bn.register_forward_hook(
+                                lambda mod, inp, out, name=name, i=i: calls.append((name, i, mod.training))
+                            )
+                        )
+                before = {
+                    name: [b.clone() for b in net.buffers() if b.is_floating_point()] for name, net in named.items()
+                }
                 result = update(*a, **kw)
                 for h in hooks:
                     h.remove()
                 for name, net in named.items():
                     after = [b for b in net.buffers() if b.is_floating_point()]
-                    seen["moved"] |= {name} if any(not torch.equal(x, y) for x, y in zip(before[name], after, strict=True)) else set()
+                    seen["moved"] |= (
+                        {name}
+                        if any(not torch.equal(x, y) for x, y in zip(before[name], after, strict=True))
+                        else set()
+                    )
                 for name, i, training in calls:
                     if i == 0 or not seen["passes"] or seen["passes"][-1][1] != name:
                         seen["passes"].append(["", name])
@@ -67,9 +77,9 @@ def hook_count(m, monkeypatch) -> dict:
 
 @pytest.mark.parametrize("script,flags,expected", CASES, ids=[f"{c[0][:-8]}-{i}" for i, c in enumerate(CASES)])
 def test_first_update_line_shows_the_modes_the_layers_ran_in(script, flags, expected, monkeypatch, tmp_path, capsys):
-    # bug caught: PassTrace's hook reading `not layer.training` (E printed for a T pass), or a step's set_mode naming
-    # another step (set_mode(qf, args.critic_modes[0], "Critic-II") in actor_gradients), or __exit__ not adding a network
-    # whose buffers moved
+    # bug caught: PassTrace's hook reading `not layer.training` (E printed for a T pass), or a step's
+    # set_mode naming another step (set_mode(qf, args.critic_modes[0], "Critic-II") in actor_gradients), or
+    # __exit__ not adding a network whose buffers moved
     seen = hook_count(tiny_runs.MODULES[script], monkeypatch)
     fingerprint = tiny_runs.run(script, monkeypatch, tmp_path, capsys, **flags)
     lines = [line for line in fingerprint["console"] if line.startswith("first update: ")]
@@ -78,5 +88,7 @@ def test_first_update_line_shows_the_modes_the_layers_ran_in(script, flags, expe
         assert f" {text}," in lines[0] or f" {text};" in lines[0], (text, lines[0])
     passes, moved = lines[0][len("first update: ") :].split("; running stats moved: ")
     shown = re.findall(r" (\S+) \((\w+)\)(?:,|$)", " " + passes)
-    assert [(mode, net) for mode, net in shown] == [(m[0] if len(set(m)) == 1 else f"mixed {m}", n) for m, n in seen["passes"]]
+    assert [(mode, net) for mode, net in shown] == [
+        (m[0] if len(set(m)) == 1 else f"mixed {m}", n) for m, n in seen["passes"]
+    ]
     assert set(moved.split(", ")) - {"none"} == seen["moved"]

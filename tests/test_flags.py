@@ -98,14 +98,18 @@ def test_every_flag_changes_a_tiny_run_or_says_why_it_cannot(script, monkeypatch
             value = first_run_dir(script, monkeypatch, tmp_path / "resumed", capsys, **extra)
         else:
             value = alternative(script, name)
-        changed = run(script, monkeypatch, tmp_path / name, capsys, reference=references.get(key), **extra | {name: value})
+        changed = run(
+            script, monkeypatch, tmp_path / name, capsys, reference=references.get(key), **extra | {name: value}
+        )
         flag = f"--{name.replace('_', '-')} {value!r}"
         if name in REFUSED_HERE:
             if flag.split()[0] not in changed.get("refused", ""):
                 problems.append(f"{flag} was not refused here ({REFUSED_HERE[name]}): {changed}")
         elif name in INERT:
             if differences(references[key], changed):
-                problems.append(f"{flag} is listed as inert ({INERT[name]}) but changed {differences(references[key], changed)}")
+                problems.append(
+                    f"{flag} is listed as inert ({INERT[name]}) but changed {differences(references[key], changed)}"
+                )
         elif "refused" in changed:
             problems.append(f"{flag} was refused: {changed['refused']}")
         elif not differences(references[key], changed):
@@ -121,7 +125,9 @@ def first_run_dir(script: str, monkeypatch, tmp_path, capsys, **flags) -> str:
 
 
 # (script, flags whose last one another turns off, the flags that turn it on)
-WANDB = [(s, {"wandb_entity": "someone"}, {"track": True}) for s in TINY] + [("sac_mabn.py", {"wandb_project_name": "p"}, {"track": True})]
+WANDB = [(s, {"wandb_entity": "someone"}, {"track": True}) for s in TINY] + [
+    ("sac_mabn.py", {"wandb_project_name": "p"}, {"track": True})
+]
 REFUSALS = WANDB + [
     ("ddpg_mabn.py", {"target_noise_clip": 0.2}, {"target_policy_noise": 0.1}),
     ("sac_mabn.py", {"alpha": 0.05}, {"autotune": False}),
@@ -154,18 +160,31 @@ def test_a_flag_that_another_flag_turns_off_is_refused_in_one_sentence(script, f
 
 
 IDLE_NORM_FLAGS = {"bn_momentum": 0.5, "bn_eps": 0.5, "brn_warmup_steps": 5, "brn_rmax": 2.0, "brn_dmax": 1.0}
-IDLE_NORM_FLAGS |= {"norm_position": "before-linear", "actor_modes": "TE", "critic_modes": "TTE", "target_norm_stats": "copy"}
+IDLE_NORM_FLAGS |= {
+    "norm_position": "before-linear",
+    "actor_modes": "TE",
+    "critic_modes": "TTE",
+    "target_norm_stats": "copy",
+}
 
 
 @pytest.mark.parametrize("script", list(TINY))
-def test_norm_flags_without_their_layers_are_named_on_the_startup_line_and_change_nothing(script, monkeypatch, tmp_path, capsys):
+def test_norm_flags_without_their_layers_are_named_on_the_startup_line_and_change_nothing(
+    script, monkeypatch, tmp_path, capsys
+):
     # bugs caught: a norm flag given to a network without that norm (as a study sweeping the norms gives every cell
     # the same flags) dropped without a word, or named as idle where it acts (then the run changes); the startup line
     # naming flags left at their defaults
     m = MODULES[script]
     defaults = m.Args()
-    idle = {k: v if v != getattr(defaults, k) else alternative(script, k) for k, v in IDLE_NORM_FLAGS.items() if hasattr(defaults, k)}
-    origin = {"actor_norm": "none", "critic_norm": "none"} | ({"encoder_norm": "bn"} if script == "drqv2_mabn.py" else {})
+    idle = {
+        k: v if v != getattr(defaults, k) else alternative(script, k)
+        for k, v in IDLE_NORM_FLAGS.items()
+        if hasattr(defaults, k)
+    }
+    origin = {"actor_norm": "none", "critic_norm": "none"} | (
+        {"encoder_norm": "bn"} if script == "drqv2_mabn.py" else {}
+    )
     built, built_idle = {}, {}
     reference = run(script, monkeypatch, tmp_path / "reference", capsys, built, **origin)
     changed = run(script, monkeypatch, tmp_path / "changed", capsys, built_idle, **origin | idle)

@@ -36,7 +36,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from conftest import ROOT, load_script, scalar_tags  # noqa: E402
 
 GOLDEN = Path(__file__).resolve().parent / "golden_runs.json"
-COMMON = {"seed": 3, "cuda": False, "checkpoint_freq": 0, "eval_episodes": 1, "log_freq": 10, "torch_deterministic": True}
+COMMON = {
+    "seed": 3,
+    "cuda": False,
+    "checkpoint_freq": 0,
+    "eval_episodes": 1,
+    "log_freq": 10,
+    "torch_deterministic": True,
+}
 # a run per script (two for SAC: CleanRL's and the paper's --crossq-style; two for DDPG and CrossQ: with Critic-I in T
 # and buffer_x mixing), each passing every update step in a few hundred steps; evaluation only at the end
 # (eval_freq = total_timesteps). crossq-TTT-mix was recorded from the pre-redesign crossq_mabn.py of e320b1a.
@@ -103,7 +110,9 @@ def test_a_seeded_run_gives_the_recorded_numbers(name, tmp_path):
             elif same_machine:
                 assert v == w, f"{name} {tag} at step {step}: {v} != recorded {w}"
             else:
-                assert abs(v - w) <= TOLERANCE * scale, f"{name} {tag} at step {step}: {v} vs recorded {w} (scale {scale})"
+                assert abs(v - w) <= TOLERANCE * scale, (
+                    f"{name} {tag} at step {step}: {v} vs recorded {w} (scale {scale})"
+                )
 
 
 if __name__ == "__main__":
@@ -114,5 +123,7 @@ if __name__ == "__main__":
     os.environ.setdefault("MUJOCO_GL", "egl")
     with tempfile.TemporaryDirectory() as tmp:
         runs = {name: run_values(name, Path(tmp) / name) for name in RUNS}
-    GOLDEN.write_text(json.dumps({"machine": machine(), "dtype": "float64", "root": str(ROOT.name), "runs": runs}, indent=1) + "\n")
+    GOLDEN.write_text(
+        json.dumps({"machine": machine(), "dtype": "float64", "root": str(ROOT.name), "runs": runs}, indent=1) + "\n"
+    )
     print(f"wrote {GOLDEN} ({len(runs)} runs)")

@@ -89,7 +89,9 @@ def test_batch_renorm_folded_affine_matches_the_formula_with_weight_and_bias():
         brn.running_mean.uniform_(-1, 1)
         brn.running_var.uniform_(0.5, 2)
     old_mean, old_var = brn.running_mean.clone(), brn.running_var.clone()
-    x = (torch.randn(2, 3, 32, dtype=torch.double) * torch.tensor([0.3, 1.0, 4.0]).double()[:, None] + 0.5).requires_grad_()
+    x = (
+        torch.randn(2, 3, 32, dtype=torch.double) * torch.tensor([0.3, 1.0, 4.0]).double()[:, None] + 0.5
+    ).requires_grad_()
     g = torch.randn_like(x)
     y = brn(x)
     (y * g).sum().backward()
@@ -103,7 +105,9 @@ def test_batch_renorm_folded_affine_matches_the_formula_with_weight_and_bias():
     r = (std / running_std).clamp(1 / 1.6, 1.6).detach()
     d = ((mean - old_mean) / running_std).clamp(-0.7, 0.7).detach()
     assert torch.any(r == 1.6) or torch.any(r == 1 / 1.6)  # the clip is exercised
-    want = (((flat - mean[:, None]) / std[:, None] * r[:, None] + d[:, None]) * w[:, None] + b[:, None]).reshape(2, 3, 32)
+    want = (((flat - mean[:, None]) / std[:, None] * r[:, None] + d[:, None]) * w[:, None] + b[:, None]).reshape(
+        2, 3, 32
+    )
     (want * g).sum().backward()
     torch.testing.assert_close(y, want)
     for got, expected in zip(grads, (xr.grad, w.grad, b.grad), strict=True):
@@ -164,5 +168,7 @@ def test_norm_passes_use_the_fast_kernels(kind):
         norm.train(mode == "T")
         with OpLog() as log:
             norm(x)
-        assert ("native_batch_norm" in log.ops) == (mode == "E") and "clone" not in log.ops and "copy_" not in log.ops, log.ops
+        assert (
+            ("native_batch_norm" in log.ops) == (mode == "E") and "clone" not in log.ops and "copy_" not in log.ops
+        ), log.ops
         assert ("native_group_norm" in log.ops) == (mode == "T")

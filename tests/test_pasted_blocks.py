@@ -15,7 +15,14 @@ from paste_blocks import BLOCKS, block  # noqa: E402
 LANDMARKS = {
     "norm layers": ("class BatchRenorm", "def set_mode", "class PassTrace"),
     "Q bias": ("def q_bias", "def soft_q_bias"),
-    "run": ("class ConfigError", "def setup_torch", "class Progress", "def save_checkpoint", "class StopSignals", "class Run"),
+    "run": (
+        "class ConfigError",
+        "def setup_torch",
+        "class Progress",
+        "def save_checkpoint",
+        "class StopSignals",
+        "class Run",
+    ),
 }
 
 
@@ -24,7 +31,9 @@ def test_pasted_blocks_are_identical(name):
     # bug caught: a block edited in one script only (sdsac_mabn.py's soft_q_bias normalizer max(|G|, 10) -> max(|G|, 1))
     blocks = {script: block((ROOT / script).read_text(), name) for script in SCRIPTS}
     differ = [s for s, b in blocks.items() if b != blocks["sac_mabn.py"]]
-    assert not differ, f"the {name} block differs from sac_mabn.py's in {differ}: fix it once, then tools/paste_blocks.py"
+    assert not differ, (
+        f"the {name} block differs from sac_mabn.py's in {differ}: fix it once, then tools/paste_blocks.py"
+    )
     for landmark in LANDMARKS[name]:
         assert landmark in blocks["sac_mabn.py"]
 
@@ -50,7 +59,9 @@ def test_each_pasted_block_runs_alone_on_the_script_s_imports(name, script):
     # block; Run calling check_args, or raising ConfigError defined outside the block), so that a fix to it is not
     # made in the block alone and a copy of it in another codebase does not run
     text = (ROOT / script).read_text()
-    imports = [ast.get_source_segment(text, n) for n in ast.parse(text).body if isinstance(n, (ast.Import, ast.ImportFrom))]
+    imports = [
+        ast.get_source_segment(text, n) for n in ast.parse(text).body if isinstance(n, (ast.Import, ast.ImportFrom))
+    ]
     source = "\n".join(imports) + "\n\n\n" + block(text, name) + "\n"
     namespace = {"__name__": "pasted_block", "__file__": str(ROOT / script)}  # what every module has
     exec(compile(source, f"<{name} block of {script}>", "exec"), namespace)  # class bodies and signatures run here

@@ -19,7 +19,8 @@ MODULES = {"sac": sac, "crossq": cq}
 GAMMA, ALPHA = 0.9, 0.7
 if "QBiasPendulum-v0" not in gym.registry:  # short episodes: a few evaluations and estimates in a second
     gym.register("QBiasPendulum-v0", entry_point="gymnasium.envs.classic_control:PendulumEnv", max_episode_steps=20)
-LENGTHS = [5, 1, 6, 3]  # with 6 states wanted, 4 per episode: 4 + 1 + 4 >= 6 after three episodes; the fourth never starts
+# with 6 states wanted, 4 per episode: 4 + 1 + 4 >= 6 after three episodes; the fourth never starts
+LENGTHS = [5, 1, 6, 3]
 
 
 def soft_return_by_hand(rewards, bonuses, gamma: float, n: int, t: int) -> float:
@@ -59,12 +60,15 @@ def test_same_step_returns_are_the_authors_port():
 
 
 def test_soft_q_bias_normalizes_each_state_by_max_abs_g_and_10():
-    # bugs caught: REDQ's per-state normalizer max(|G|, 10) replaced by cal_est_bias's |mean G| + 1e-3, by |G| unclipped,
-    # by max(G, 10) (no abs: a return of -20 divided by 10), or clipped at another floor; the std of another quantity
+    # bugs caught: REDQ's per-state normalizer max(|G|, 10) replaced by cal_est_bias's |mean G| + 1e-3, by
+    # |G| unclipped, by max(G, 10) (no abs: a return of -20 divided by 10), or clipped at another floor; the
+    # std of another quantity
     q, g = np.array([1.0, -30.0, 12.0, 0.5, 3.0]), np.array([4.0, -20.0, 15.0, -9.5, 2.0])
     bias = np.array([(1 - 4) / 10, (-30 + 20) / 20, (12 - 15) / 15, (0.5 + 9.5) / 10, (3 - 2) / 10])
     got = sac.soft_q_bias(q, g)
-    assert got == pytest.approx({"diagnostics/q_bias_mean": bias.mean(), "diagnostics/q_bias_std": bias.std()}, rel=1e-12)
+    assert got == pytest.approx(
+        {"diagnostics/q_bias_mean": bias.mean(), "diagnostics/q_bias_std": bias.std()}, rel=1e-12
+    )
 
 
 def test_the_estimate_takes_the_authors_numbers_of_states():
@@ -130,11 +134,11 @@ def nets(m, critic_i: str, seed: int = 0):
 @pytest.mark.parametrize("critic_i", ["E", "T"])
 def test_estimate_on_hand_made_episodes(name, critic_i, monkeypatch):
     # bugs caught: the cutoff off by one (a state too many or too few per episode); episodes counted by their length
-    # rather than the states they give (the third never played); an episode's return cut at the cutoff instead of
-    # summed to its end; the bonus +alpha log pi (the entropy's sign); REDQ's pairing instead of the authors'; a stale or fixed alpha; the min of the twins
-    # instead of their mean; Critic-I T's Q from the running statistics, Critic-I E's from batch statistics; the env
-    # fed the critic's [-1, 1] actions (CrossQ) or the critic fed the env's; the first reset unseeded, or every reset
-    # reseeded (each episode then the same)
+    # rather than the states they give (the third never played); an episode's return cut at the cutoff instead of summed
+    # to its end; the bonus +alpha log pi (the entropy's sign); REDQ's pairing instead of the authors'; a stale or fixed
+    # alpha; the min of the twins instead of their mean; Critic-I T's Q from the running statistics, Critic-I E's from
+    # batch statistics; the env fed the critic's [-1, 1] actions (CrossQ) or the critic fed the env's; the first reset
+    # unseeded, or every reset reseeded (each episode then the same)
     m = MODULES[name]
     monkeypatch.setattr(m, "SOFT_Q_BIAS_STATES", 6)
     monkeypatch.setattr(m, "SOFT_Q_BIAS_CUTOFF", 4)
@@ -158,7 +162,9 @@ def test_estimate_on_hand_made_episodes(name, critic_i, monkeypatch):
     assert len(env.seeds) == 3 and isinstance(env.seeds[0], int) and env.seeds[1:] == [None, None]
     assert len(drawn) == sum(played)  # every played episode to its end
     env_units = 2.0 if m is cq else 1.0  # CrossQ's policy acts in [-1, 1]; the env's bounds are [-2, 2]
-    np.testing.assert_allclose(np.concatenate([np.concatenate(a) for a in env.actions]), env_units * actions[: sum(played), 0], atol=1e-6)
+    np.testing.assert_allclose(
+        np.concatenate([np.concatenate(a) for a in env.actions]), env_units * actions[: sum(played), 0], atol=1e-6
+    )
     states, acts, returns, start = [], [], [], 0
     for e, n in enumerate(played):
         bonuses = -ALPHA * log_pis[start : start + n].numpy().astype(np.float64)
@@ -204,7 +210,9 @@ def test_estimate_draws_only_its_own_random_numbers_and_moves_no_statistic(name,
     rngs = torch.get_rng_state(), np.random.get_state()[1].copy(), random.getstate()
     first = m.estimate_soft_q_bias(actor, qf, HandMadeEpisodes(LENGTHS * 3), ALPHA, 40, args, torch.device("cpu"))
     assert (
-        torch.equal(torch.get_rng_state(), rngs[0]) and np.array_equal(np.random.get_state()[1], rngs[1]) and random.getstate() == rngs[2]
+        torch.equal(torch.get_rng_state(), rngs[0])
+        and np.array_equal(np.random.get_state()[1], rngs[1])
+        and random.getstate() == rngs[2]
     )
     after = [*actor.state_dict().values(), *qf.state_dict().values()]
     assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
@@ -224,14 +232,25 @@ def test_a_sac_run_with_the_estimate_trains_as_one_without_it(tmp_path, monkeypa
     # evaluation env's): the run's losses, returns and evaluations then differ from a run whose estimate is skipped
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sac, "SOFT_Q_BIAS_STATES", 30)
-    args = sac.Args(env_id="QBiasPendulum-v0", total_timesteps=60, learning_starts=20, batch_size=8, actor_hidden=(8,), critic_hidden=(8,))
+    args = sac.Args(
+        env_id="QBiasPendulum-v0",
+        total_timesteps=60,
+        learning_starts=20,
+        batch_size=8,
+        actor_hidden=(8,),
+        critic_hidden=(8,),
+    )
     args = dataclasses.replace(args, eval_freq=20, eval_episodes=1, log_freq=10, checkpoint_freq=0, cuda=False)
     runs = []
     for name, estimate in (("with", sac.estimate_soft_q_bias), ("without", lambda *a, **kw: {})):
         monkeypatch.setattr(sac, "estimate_soft_q_bias", estimate)  # (two run names: both runs may start in one second)
         runs.append(scalar_tags(tmp_path / sac.main(dataclasses.replace(args, exp_name=name))["run_dir"]))
     with_it, without = runs
-    assert [s for s, _ in with_it["diagnostics/q_bias_mean"]] == [19, 39, 59] and "diagnostics/q_bias_mean" not in without
+    assert [s for s, _ in with_it["diagnostics/q_bias_mean"]] == [
+        19,
+        39,
+        59,
+    ] and "diagnostics/q_bias_mean" not in without
     trained = {k: v for k, v in with_it.items() if not k.startswith(("diagnostics/q_bias", "charts/SPS"))}
     assert trained.keys() == {k: v for k, v in without.items() if k != "charts/SPS"}.keys()
     assert trained == {k: without[k] for k in trained}

@@ -70,7 +70,11 @@ def test_readme_snippet_runs_each_step_in_its_mode_and_moves_only_t_statistics()
         seen.clear()
         before = running_stats(ns)
         ns["update_critic"](s, a, r, s2, torch.zeros(len(s), 1))
-        expected = [("actor_target", actor_modes[1] == "T"), ("critic_target", critic_modes[2] == "T"), ("critic", critic_modes[1] == "T")]
+        expected = [
+            ("actor_target", actor_modes[1] == "T"),
+            ("critic_target", critic_modes[2] == "T"),
+            ("critic", critic_modes[1] == "T"),
+        ]
         assert seen == expected, (actor_modes, critic_modes)
         assert moved(before, running_stats(ns)) == {name for name, train in expected if train}
         seen.clear()
@@ -91,7 +95,9 @@ def test_readme_snippet_target_update_averages_parameters_and_running_statistics
     for name in ("actor", "critic"):
         online, target = ns[name].state_dict(), ns[f"{name}_target"].state_dict()
         old[name] = {k: v.clone() for k, v in target.items()}
-        expected[name] = {k: old[name][k].lerp(v, tau) if v.is_floating_point() else old[name][k] for k, v in online.items()}
+        expected[name] = {
+            k: old[name][k].lerp(v, tau) if v.is_floating_point() else old[name][k] for k, v in online.items()
+        }
         assert any(not torch.equal(v, target[k]) for k, v in online.items() if "running" in k)
     ns["update_targets"]()
     for name in ("actor", "critic"):
@@ -142,5 +148,7 @@ def test_readme_snippet_prints_the_modes_and_moved_statistics_as_they_were(capsy
         before = running_stats(ns)
         ns["show"](ns[update], steps, *args)
         [(name, forwards, moved_nets)] = printed(capsys.readouterr().out)
-        assert name == update and [(net, mode) for _, mode, net in forwards] == [(net, "TE"[not train]) for net, train in seen]
+        assert name == update and [(net, mode) for _, mode, net in forwards] == [
+            (net, "TE"[not train]) for net, train in seen
+        ]
         assert moved_nets == moved(before, running_stats(ns)) == expected

@@ -65,7 +65,9 @@ def test_discounted_returns_and_q_bias():
     np.testing.assert_allclose(sac.discounted_returns([1.0, 2.0, 4.0], 0.5), [1 + 0.5 * 2 + 0.25 * 4, 2 + 0.5 * 4, 4])
     q, g = np.array([3.0, 1.0]), np.array([2.0, 2.0])
     bias = (q - g) / (2.0 + 1e-3)
-    assert sac.q_bias(q, g) == pytest.approx({"diagnostics/q_bias_mean": bias.mean(), "diagnostics/q_bias_std": bias.std()})
+    assert sac.q_bias(q, g) == pytest.approx(
+        {"diagnostics/q_bias_mean": bias.mean(), "diagnostics/q_bias_std": bias.std()}
+    )
 
 
 def test_progress_lines_for_a_file_and_a_terminal(monkeypatch):
@@ -146,11 +148,19 @@ def test_the_console_says_when_updates_start(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(sac, "Progress", EveryStep)
     monkeypatch.chdir(tmp_path)
-    tiny = dict(env_id="Pendulum-v1", batch_size=8, actor_hidden=(8,), critic_hidden=(8,), eval_freq=1000, eval_episodes=1)
-    assert sac.main(sac.Args(**tiny, total_timesteps=30, learning_starts=20, checkpoint_freq=0))["status"] == "completed"
+    tiny = dict(
+        env_id="Pendulum-v1", batch_size=8, actor_hidden=(8,), critic_hidden=(8,), eval_freq=1000, eval_episodes=1
+    )
+    assert (
+        sac.main(sac.Args(**tiny, total_timesteps=30, learning_starts=20, checkpoint_freq=0))["status"] == "completed"
+    )
     out = capsys.readouterr().out.splitlines()
-    assert [line for line in out if line.startswith("updates")] == ["updates start now: step 20; steps/s and the ETA count from here"]
-    progress = {int(line.split()[1].split("/")[0]): line for line in out if line.startswith("step ") and " ETA " in line}
+    assert [line for line in out if line.startswith("updates")] == [
+        "updates start now: step 20; steps/s and the ETA count from here"
+    ]
+    progress = {
+        int(line.split()[1].split("/")[0]): line for line in out if line.startswith("step ") and " ETA " in line
+    }
     assert sorted(progress) == list(range(1, 31))
     assert all(progress[s].endswith("ETA after the warm-up (updates start at step 20)") for s in range(1, 21))
     assert not any("warm-up" in progress[s] for s in range(21, 31)) and restarts == [20]
@@ -175,7 +185,9 @@ def test_a_second_ctrl_c_mid_step_ends_the_run_with_its_summary(tmp_path, monkey
 
     monkeypatch.setattr(sac, "make_env", interrupted_at_step_25)
     monkeypatch.chdir(tmp_path)
-    tiny = dict(env_id="Pendulum-v1", batch_size=8, actor_hidden=(8,), critic_hidden=(8,), eval_freq=1000, eval_episodes=1)
+    tiny = dict(
+        env_id="Pendulum-v1", batch_size=8, actor_hidden=(8,), critic_hidden=(8,), eval_freq=1000, eval_episodes=1
+    )
     summary = sac.main(sac.Args(**tiny, total_timesteps=40, learning_starts=20, checkpoint_freq=0))
     assert summary["status"] == "interrupted" and summary["steps"] == 24 and summary["updates"] == 4
     assert sac.json.loads((tmp_path / summary["run_dir"] / "summary.json").read_text())["steps"] == 24
@@ -295,4 +307,6 @@ def test_the_startup_line_carries_the_script_s_word_on_the_env(monkeypatch, tmp_
 
     monkeypatch.setattr(tiny_runs.MODULES["sac_mabn.py"], "env_note", lambda args: f"{args.env_id}: a word on it")
     console = tiny_runs.run("sac_mabn.py", monkeypatch, tmp_path, capsys)["console"]
-    assert console[0].startswith("run runs/FlagTiny-v0__sac_mabn__1__<time> on cpu; FlagTiny-v0: a word on it; follow it with")
+    assert console[0].startswith(
+        "run runs/FlagTiny-v0__sac_mabn__1__<time> on cpu; FlagTiny-v0: a word on it; follow it with"
+    )

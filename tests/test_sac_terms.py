@@ -23,19 +23,28 @@ MAKE_ENV = sac.make_env
 
 B = 9
 LOW, HIGH = torch.tensor([-1.0, 0.0]), torch.tensor([3.0, 3.0])  # scale (2, 1.5), bias (1, 1.5): sum of log scales != 0
-SPACES = SimpleNamespace(observation_space=gym.spaces.Box(-1, 1, (3,)), action_space=gym.spaces.Box(LOW.numpy(), HIGH.numpy()))
+SPACES = SimpleNamespace(
+    observation_space=gym.spaces.Box(-1, 1, (3,)), action_space=gym.spaces.Box(LOW.numpy(), HIGH.numpy())
+)
 GAMMA, ALPHA, LR = 0.9, 0.3, 0.1
 # a time limit of a few steps: Hopper-v4 both terminates (it falls) and is truncated within 60 random steps
 if "SacTermsHopper-v0" not in gym.registry:
     gym.register("SacTermsHopper-v0", entry_point="gymnasium.envs.mujoco.hopper_v4:HopperEnv", max_episode_steps=15)
 if "SacTermsVideoHopper-v0" not in gym.registry:  # rendering is slow on CPUs: few, small frames
     kwargs = {"width": 64, "height": 64}
-    gym.register("SacTermsVideoHopper-v0", entry_point="gymnasium.envs.mujoco.hopper_v4:HopperEnv", max_episode_steps=4, kwargs=kwargs)
+    gym.register(
+        "SacTermsVideoHopper-v0",
+        entry_point="gymnasium.envs.mujoco.hopper_v4:HopperEnv",
+        max_episode_steps=4,
+        kwargs=kwargs,
+    )
 if "SacTermsPendulum-v0" not in gym.registry:
     gym.register("SacTermsPendulum-v0", entry_point="gymnasium.envs.classic_control:PendulumEnv", max_episode_steps=10)
 
 
-def sample_by_hand(actor: nn.Module, obs: torch.Tensor, mode: str, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_by_hand(
+    actor: nn.Module, obs: torch.Tensor, mode: str, noise: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """CleanRL's Actor.get_action: log-std squashed into [-5, 2], a reparameterized Normal sample, tanh, scaled to
     the bounds, log-probability with the tanh correction log(scale * (1 - y^2) + 1e-6)."""
     mean, log_std = mlp_by_hand(actor.net, obs, mode)[0].chunk(2, dim=-1)
@@ -54,7 +63,10 @@ def script_noise(n: int = B) -> torch.Tensor:
 
 
 def tiny_args(**kw):
-    return sac.Args(**{"env_id": "Pendulum-v1", "actor_hidden": (8, 8), "critic_hidden": (8, 8), "batch_size": B, "gamma": GAMMA} | kw)
+    return sac.Args(
+        **{"env_id": "Pendulum-v1", "actor_hidden": (8, 8), "critic_hidden": (8, 8), "batch_size": B, "gamma": GAMMA}
+        | kw
+    )
 
 
 def make_nets(args):
@@ -62,7 +74,12 @@ def make_nets(args):
     norm layer with running statistics and affine parameters far from their initial 0, 1."""
     torch.manual_seed(0)
     actor = sac.Actor(
-        SPACES, args.actor_hidden, sac.norm_config(args, args.actor_norm), args.log_std_bounds, args.log_std_clip, args.log_prob
+        SPACES,
+        args.actor_hidden,
+        sac.norm_config(args, args.actor_norm),
+        args.log_std_bounds,
+        args.log_std_clip,
+        args.log_prob,
     )
     qf = sac.TwinCritic(SPACES, args.critic_hidden, sac.norm_config(args, args.critic_norm))
     qf_target = copy.deepcopy(qf)
@@ -89,7 +106,17 @@ def make_batch(n: int = B, seed: int = 1):
     return sac.Batch(obs, actions, rewards, next_obs, terminations)
 
 
-def update_steps(args, actor, qf, qf_target, q_optimizer=None, actor_optimizer=None, log_alpha=None, alpha=ALPHA, alpha_optimizer=None):
+def update_steps(
+    args,
+    actor,
+    qf,
+    qf_target,
+    q_optimizer=None,
+    actor_optimizer=None,
+    log_alpha=None,
+    alpha=ALPHA,
+    alpha_optimizer=None,
+):
     """The script's update_critic(data) and update_actor(data, buffer_x) on these networks and optimizers, as main builds them."""
     temperature, optimizers = (
         sac.Temperature(log_alpha, torch.as_tensor(alpha), -2.0),
@@ -142,7 +169,10 @@ def test_actor_and_temperature_losses_and_diagnostics(actor_modes, critic_modes,
     data, mix = make_batch(), make_batch(3, seed=2) if mixed else None
     log_alpha, alpha = torch.tensor(math.log(ALPHA), requires_grad=True), torch.tensor(ALPHA)
     actor0, qf0 = copy.deepcopy(actor), copy.deepcopy(qf)
-    actor_optimizer, alpha_optimizer = torch.optim.SGD(actor.parameters(), lr=LR), torch.optim.Adam([log_alpha], lr=0.01)
+    actor_optimizer, alpha_optimizer = (
+        torch.optim.SGD(actor.parameters(), lr=LR),
+        torch.optim.Adam([log_alpha], lr=0.01),
+    )
     torch.manual_seed(7)
     _, update_actor = update_steps(args, actor, qf, None, None, actor_optimizer, log_alpha, alpha, alpha_optimizer)
     metrics = update_actor(data, mix)
@@ -163,7 +193,9 @@ def test_actor_and_temperature_losses_and_diagnostics(actor_modes, critic_modes,
     assert alpha == log_alpha.detach().exp()
     # the paper's a_c: all of Critic-I's actions, mixed-in rows included, against the buffer batch's
     a_c = actions.detach()
-    torch.testing.assert_close(metrics["diagnostics/a_mean_diff"], torch.linalg.norm(a_c.mean(0) - data.actions.mean(0)))
+    torch.testing.assert_close(
+        metrics["diagnostics/a_mean_diff"], torch.linalg.norm(a_c.mean(0) - data.actions.mean(0))
+    )
     torch.testing.assert_close(metrics["diagnostics/a_var_diff"], torch.linalg.norm(a_c.var(0) - data.actions.var(0)))
     torch.testing.assert_close(qf.critic_i_batch, torch.cat([obs, a_c], 1))
 
@@ -188,7 +220,8 @@ def test_actor_sample_and_deterministic_action_are_cleanrls():
     args = tiny_args(actor_norm="none")
     actor, _, _ = make_nets(args)
     obs = torch.randn(B, 3)
-    action = assert_sample_is(sample_by_hand, actor, obs, (0.5, -3.0))  # raw log stds inside [-5, 2]: a clamp keeps them
+    # raw log stds inside [-5, 2]: a clamp keeps them
+    action = assert_sample_is(sample_by_hand, actor, obs, (0.5, -3.0))
     mean = mlp_by_hand(actor.net, obs, "E")[0, :, :2]
     torch.testing.assert_close(actor.deterministic(obs), torch.tanh(mean) * (HIGH - LOW) / 2 + (HIGH + LOW) / 2)
     assert torch.all((action >= LOW) & (action <= HIGH))
@@ -205,7 +238,9 @@ def test_loop_runs_cleanrls_schedule_and_moves_the_target_by_tau(tmp_path, monke
     def update_target(online, target, tau, norm_stats):
         old = [p.clone() for p in target.parameters()]
         real_update_target(online, target, tau, norm_stats)
-        assert all(p.requires_grad for p in online.parameters()) and not any(p.requires_grad for p in target.parameters())
+        assert all(p.requires_grad for p in online.parameters()) and not any(
+            p.requires_grad for p in target.parameters()
+        )
         for new, o, src in zip(target.parameters(), old, online.parameters(), strict=True):
             torch.testing.assert_close(new, o + 0.2 * (src - o))
         assert all(torch.equal(a, b) for a, b in zip(sac.norm_buffers(target), sac.norm_buffers(online), strict=True))
@@ -243,8 +278,16 @@ def test_main_tunes_alpha_toward_minus_the_action_dim_and_each_optimizer_takes_i
         return real_update_steps(nets, optimizers, temperature, args)
 
     monkeypatch.setattr(sac, "update_steps", update_steps)
-    args = tiny_args(env_id="SacTermsHopper-v0", total_timesteps=12, learning_starts=10, batch_size=8, eval_freq=1000, eval_episodes=1)
-    assert sac.main(dataclasses.replace(args, policy_lr=2e-4, q_lr=5e-4))["status"] == "completed"  # both apart from 3e-4, 1e-3
+    args = tiny_args(
+        env_id="SacTermsHopper-v0",
+        total_timesteps=12,
+        learning_starts=10,
+        batch_size=8,
+        eval_freq=1000,
+        eval_episodes=1,
+    )
+    # both apart from 3e-4, 1e-3
+    assert sac.main(dataclasses.replace(args, policy_lr=2e-4, q_lr=5e-4))["status"] == "completed"
     nets, optimizers, temperature = seen["nets"], seen["optimizers"], seen["temperature"]
     assert temperature.target_entropy == -3.0  # -|A|: Hopper has 3 torques
     for optimizer, params, lr in (
@@ -312,12 +355,23 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
                 return super().sample(obs, generator)
             before = [b.clone() for b in self.buffers()]
             out = super().sample(obs)
-            acted.append(not self.training and all(torch.equal(a, b) for a, b in zip(before, self.buffers(), strict=True)))
+            acted.append(
+                not self.training and all(torch.equal(a, b) for a, b in zip(before, self.buffers(), strict=True))
+            )
             return out
 
     monkeypatch.setattr(sac, "ReplayBuffer", RecordingBuffer)
     monkeypatch.setattr(sac, "Actor", RecordingActor)
-    sac.main(tiny_args(env_id="SacTermsHopper-v0", total_timesteps=60, learning_starts=40, batch_size=8, eval_freq=1000, eval_episodes=1))
+    sac.main(
+        tiny_args(
+            env_id="SacTermsHopper-v0",
+            total_timesteps=60,
+            learning_starts=40,
+            batch_size=8,
+            eval_freq=1000,
+            eval_episodes=1,
+        )
+    )
     train = [entry for entry in log if entry[0] == "train"]
     assert train[0][1] == "reset"
     steps = [i for i, entry in enumerate(train) if entry[1] == "step"]
@@ -347,7 +401,14 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     monkeypatch.chdir(tmp_path)
     log = []
     record_envs(monkeypatch, log, sigterm_in_eval_at=3)  # during the first evaluation's first episode (10 steps)
-    args = tiny_args(env_id="SacTermsPendulum-v0", total_timesteps=40, learning_starts=20, batch_size=8, eval_freq=20, eval_episodes=3)
+    args = tiny_args(
+        env_id="SacTermsPendulum-v0",
+        total_timesteps=40,
+        learning_starts=20,
+        batch_size=8,
+        eval_freq=20,
+        eval_episodes=3,
+    )
     summary = sac.main(args)
     assert summary["status"] == "interrupted" and summary["steps"] == 20
     evaluation = [entry[1] for entry in log if entry[0] == "eval"]
@@ -367,7 +428,8 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     assert [entry[1] for entry in log[:first_train_step] if entry[0] == "eval"] == (["reset"] + ["step"] * 10) * 3
     assert [entry[1] for entry in log[:first_train_step] if entry[0] == "bias"][:2] == ["reset", "step"]
     tags = scalar_tags(run_dir)
-    assert [s for s, _ in tags["eval/episodic_return"]] == [19, 39]  # the cut evaluation, at its own step, then the last
+    # the cut evaluation, at its own step, then the last
+    assert [s for s, _ in tags["eval/episodic_return"]] == [19, 39]
     assert [s for s, _ in tags["diagnostics/q_bias_mean"]] == [19, 39]
 
 
@@ -375,9 +437,18 @@ def test_capture_video_records_the_first_episode_of_each_evaluation(tmp_path, mo
     # bugs caught: no episode trigger (every evaluation episode recorded); the evaluation env seeded after RecordVideo
     # wraps it (its episode 0 is then the seeding reset's, and the evaluation's first episode goes unrecorded)
     monkeypatch.chdir(tmp_path)
-    args = tiny_args(env_id="SacTermsVideoHopper-v0", total_timesteps=20, learning_starts=10, batch_size=8, eval_freq=1000, eval_episodes=2)
+    args = tiny_args(
+        env_id="SacTermsVideoHopper-v0",
+        total_timesteps=20,
+        learning_starts=10,
+        batch_size=8,
+        eval_freq=1000,
+        eval_episodes=2,
+    )
     summary = sac.main(dataclasses.replace(args, capture_video=True))
-    assert sorted(p.name for p in (tmp_path / summary["run_dir"] / "videos").glob("*.mp4")) == ["rl-video-episode-0.mp4"]
+    assert sorted(p.name for p in (tmp_path / summary["run_dir"] / "videos").glob("*.mp4")) == [
+        "rl-video-episode-0.mp4"
+    ]
 
 
 # every numeric flag: a value it refuses, and the sentence's start
@@ -414,13 +485,30 @@ REFUSED = [
     ({"log_freq": 0}, "--log-freq must be positive"),
     ({"checkpoint_freq": -1}, "--checkpoint-freq must be >= 0"),
 ]
-ACCEPTED = {"gamma": [0.0, 1.0], "tau": [1.0], "bn_momentum": [1.0], "seed": [0], "learning_starts": [0], "brn_rmax": [1.0]}
-ACCEPTED |= {"brn_dmax": [0.0], "brn_warmup_steps": [0], "checkpoint_freq": [0], "critic_i_mix_ratio": [0], "adam_beta1": [0.0]}
+ACCEPTED = {
+    "gamma": [0.0, 1.0],
+    "tau": [1.0],
+    "bn_momentum": [1.0],
+    "seed": [0],
+    "learning_starts": [0],
+    "brn_rmax": [1.0],
+}
+ACCEPTED |= {
+    "brn_dmax": [0.0],
+    "brn_warmup_steps": [0],
+    "checkpoint_freq": [0],
+    "critic_i_mix_ratio": [0],
+    "adam_beta1": [0.0],
+}
 
 
 def test_every_numeric_flag_has_a_range_check():
     # bug caught: a new numeric flag (or an existing one) without a range check in check_args
-    numeric = {f.name for f in dataclasses.fields(sac.Args) if f.type in (int, float, float | None, tuple[int, ...], tuple[float, float])}
+    numeric = {
+        f.name
+        for f in dataclasses.fields(sac.Args)
+        if f.type in (int, float, float | None, tuple[int, ...], tuple[float, float])
+    }
     assert numeric == {k for flags, _ in REFUSED for k in flags} - {"actor_norm", "critic_norm"}
 
 
@@ -440,7 +528,9 @@ def test_range_checks_accept_the_closed_bounds(flag):
     # bug caught: a closed bound made open ("[0, 1]" -> "(0, 1)" for gamma refuses gamma = 1)
     for value in ACCEPTED[flag]:
         extra = {"critic_modes": "TTT"} if flag == "critic_i_mix_ratio" else {}
-        sac.check_args(sac.Args(**{"env_id": "Pendulum-v1", "total_timesteps": 1000, "learning_starts": 10, flag: value} | extra))
+        sac.check_args(
+            sac.Args(**{"env_id": "Pendulum-v1", "total_timesteps": 1000, "learning_starts": 10, flag: value} | extra)
+        )
 
 
 def test_a_discrete_env_is_pointed_to_the_script_that_takes_it():
@@ -452,7 +542,10 @@ def test_a_discrete_env_is_pointed_to_the_script_that_takes_it():
     sdsac.check_args(sdsac.Args(env_id="ALE/Pong-v5"))
 
 
-CLI_REFUSED = [("--gamma", "1.5", "--gamma must be in [0, 1], got 1.5."), ("--tau", "0", "--tau must be in (0, 1], got 0.0.")]
+CLI_REFUSED = [
+    ("--gamma", "1.5", "--gamma must be in [0, 1], got 1.5."),
+    ("--tau", "0", "--tau must be in (0, 1], got 0.0."),
+]
 
 
 @pytest.mark.parametrize("flag, value, sentence", CLI_REFUSED)
@@ -467,7 +560,9 @@ def test_cli_range_refusal_exits_1_with_one_sentence_and_no_run_dir(flag, value,
 # ---- --crossq-style: the paper's SAC (the authors' SBX SAC), no target critic ----
 
 
-def sample_by_hand_sbx(actor: nn.Module, obs: torch.Tensor, mode: str, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_by_hand_sbx(
+    actor: nn.Module, obs: torch.Tensor, mode: str, noise: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The authors' SBX actor: log-std clipped to [-20, 2]; log pi of the tanh output in [-1, 1], tanh correction
     log(1 - tanh(u)^2) exact (computed in float64, far from saturation here); the action then scaled to the bounds."""
     mean, log_std = mlp_by_hand(actor.net, obs, mode)[0].chunk(2, dim=-1)
@@ -538,8 +633,20 @@ def test_crossq_style_run_has_no_target_critic_and_resumes(tmp_path, monkeypatch
     # bugs caught: --crossq-style still building (and Polyak-averaging, checkpointing) a target critic; a checkpoint
     # that a --crossq-style run cannot restore
     monkeypatch.chdir(tmp_path)
-    flags = {"env_id": "SacTermsPendulum-v0", "total_timesteps": 60, "learning_starts": 20, "batch_size": 16, "eval_freq": 60}
-    flags |= {"eval_episodes": 1, "actor_hidden": (8,), "critic_hidden": (8,), "checkpoint_freq": 40, "crossq_style": True}
+    flags = {
+        "env_id": "SacTermsPendulum-v0",
+        "total_timesteps": 60,
+        "learning_starts": 20,
+        "batch_size": 16,
+        "eval_freq": 60,
+    }
+    flags |= {
+        "eval_episodes": 1,
+        "actor_hidden": (8,),
+        "critic_hidden": (8,),
+        "checkpoint_freq": 40,
+        "crossq_style": True,
+    }
     calls = []
     monkeypatch.setattr(sac, "update_target", lambda *a: calls.append(a))
     summary = sac.main(sac.Args(**flags))

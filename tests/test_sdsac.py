@@ -92,7 +92,9 @@ def record_norm_passes(nets: dict) -> list:
                     state["before"] = mod.running_mean.clone()
 
                 def post(mod, inputs, output, name=name, state=state):
-                    log.append((name, mod.training, not torch.equal(state["before"], mod.running_mean), inputs[0].shape[-1]))
+                    log.append(
+                        (name, mod.training, not torch.equal(state["before"], mod.running_mean), inputs[0].shape[-1])
+                    )
 
                 handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
     return log, handles
@@ -150,7 +152,9 @@ def loss_batch(seed=1) -> "sd.Batch":
     """Rows ongoing (0, 5: a full window, gamma^3), terminated (1, 3: no bootstrap) and truncated (2, 4: the window
     stops at the episode's end and bootstraps with gamma^m), with the discounts the buffer gives them."""
     data = tiny_batch(seed)
-    return data._replace(discounts=GAMMA**M_STEPS * (1 - TERMINATED), old_entropy=math.log(N_ACTIONS) * torch.rand(BATCH))
+    return data._replace(
+        discounts=GAMMA**M_STEPS * (1 - TERMINATED), old_entropy=math.log(N_ACTIONS) * torch.rand(BATCH)
+    )
 
 
 MODES = [("TT", "ETT"), ("EE", "TEE")]  # MA-BN; and E wherever MA-BN has T
@@ -270,14 +274,18 @@ def test_soft_target_and_critic_loss(actor_modes, critic_modes, sdsac):
     # gamma applied again on top of the stored gamma^m; the entropy term's sign flipped (+ alpha log pi); min
     # instead of the mean over the twin target critics with --avg-q (or the reverse); the anchor against the online
     # critic; the clip bound c not applied (or Q-clip's max taken as a min); the twin losses averaged instead of summed
-    args = tiny_args(actor_modes=actor_modes, critic_modes=critic_modes, avg_q=sdsac, q_clip=sdsac, q_clip_c=0.05, alpha=ALPHA)
+    args = tiny_args(
+        actor_modes=actor_modes, critic_modes=critic_modes, avg_q=sdsac, q_clip=sdsac, q_clip_c=0.05, alpha=ALPHA
+    )
     encoder, encoder_target, actor, qf, qf_target = perturbed_agent(args)
     data = loss_batch()
     enc0, enc_t0, actor0, qf0, qf_t0 = (copy.deepcopy(n) for n in (encoder, encoder_target, actor, qf, qf_target))
     rows = torch.arange(BATCH)
     with torch.no_grad():
         # Actor-II: the online actor on the online encoder's features of s_{t+m}
-        next_logp = torch.log_softmax(mlp_by_hand(actor0.net, encoder_by_hand(enc0, data.next_obs), actor_modes[1])[0], -1)
+        next_logp = torch.log_softmax(
+            mlp_by_hand(actor0.net, encoder_by_hand(enc0, data.next_obs), actor_modes[1])[0], -1
+        )
         # Critic-III: the target critics on the target encoder's features
         q_next = mlp_by_hand(qf_t0.net, encoder_by_hand(enc_t0, data.next_obs), critic_modes[2])
         q_next = (q_next[0] + q_next[1]) / 2 if sdsac else torch.minimum(q_next[0], q_next[1])
@@ -289,7 +297,9 @@ def test_soft_target_and_critic_loss(actor_modes, critic_modes, sdsac):
     y = data.returns + GAMMA**M_STEPS * (1 - TERMINATED) * v_next
     assert torch.equal(y[TERMINATED == 1], data.returns[TERMINATED == 1])  # the test's own target: no bootstrap there
     q_opt = torch.optim.SGD([*encoder.parameters(), *qf.parameters()], lr=LR)
-    update_critic, _ = update_steps(args, encoder, encoder_target, actor, qf, qf_target, q_opt, alpha=torch.tensor(ALPHA))
+    update_critic, _ = update_steps(
+        args, encoder, encoder_target, actor, qf, qf_target, q_opt, alpha=torch.tensor(ALPHA)
+    )
     metrics = update_critic(data)
     plain = [F.mse_loss(q[k], y) for k in range(2)]
     if sdsac:  # the authors' Q-clip per critic: max(MSE(Q, y), MSE(Qbar + clip(Q - Qbar, -c, c), y))
@@ -302,10 +312,15 @@ def test_soft_target_and_critic_loss(actor_modes, critic_modes, sdsac):
     torch.testing.assert_close(metrics["losses/qf_values"], q.detach().mean())
     # the step taken is the gradient of that loss (SGD: new = old - lr * grad) on the encoder and both critics
     params0 = [*enc0.parameters(), *qf0.parameters()]
-    for new, old, g in zip([*encoder.parameters(), *qf.parameters()], params0, torch.autograd.grad(loss, params0), strict=True):
+    for new, old, g in zip(
+        [*encoder.parameters(), *qf.parameters()], params0, torch.autograd.grad(loss, params0), strict=True
+    ):
         torch.testing.assert_close(new.detach(), old.detach() - LR * g)
     # no target parameter moves here (update_target moves them)
-    assert same(list(encoder_target.parameters()) + list(qf_target.parameters()), list(enc_t0.parameters()) + list(qf_t0.parameters()))
+    assert same(
+        list(encoder_target.parameters()) + list(qf_target.parameters()),
+        list(enc_t0.parameters()) + list(qf_t0.parameters()),
+    )
 
 
 @pytest.mark.parametrize(
@@ -313,13 +328,18 @@ def test_soft_target_and_critic_loss(actor_modes, critic_modes, sdsac):
 )
 def test_actor_and_temperature_losses_and_diagnostics(actor_modes, critic_modes, mixed, sdsac):
     # bugs caught: min instead of the mean over the twins in Critic-I with --avg-q (or the reverse); Critic-I on the
-    # actor's rows only (no mixed-in rows in its batch statistics); the actor loss's sign flipped; alpha dropped from it; the mixed-in rows in the loss; the
-    # entropy penalty on the detached entropy (same value, no gradient) or with beta dropped; the temperature loss's
-    # sign flipped (alpha then moves the wrong way); alpha not refreshed from log_alpha; a_mean_diff / a_var_diff
-    # over the policy's rows only (not Critic-I's whole batch) or with the variance of the probabilities;
-    # critic_i_batch without the mixed-in rows
+    # actor's rows only (no mixed-in rows in its batch statistics); the actor loss's sign flipped; alpha dropped from
+    # it; the mixed-in rows in the loss; the entropy penalty on the detached entropy (same value, no gradient) or with
+    # beta dropped; the temperature loss's sign flipped (alpha then moves the wrong way); alpha not refreshed from
+    # log_alpha; a_mean_diff / a_var_diff over the policy's rows only (not Critic-I's whole batch) or with the variance
+    # of the probabilities; critic_i_batch without the mixed-in rows
     args = tiny_args(
-        actor_modes=actor_modes, critic_modes=critic_modes, avg_q=sdsac, entropy_penalty=sdsac, critic_i_mix_ratio=mixed, autotune=True
+        actor_modes=actor_modes,
+        critic_modes=critic_modes,
+        avg_q=sdsac,
+        entropy_penalty=sdsac,
+        critic_i_mix_ratio=mixed,
+        autotune=True,
     )
     encoder, encoder_target, actor, qf, qf_target = perturbed_agent(args)
     data, mix = loss_batch(), tiny_batch(seed=2, n=mixed) if mixed else None
@@ -346,7 +366,9 @@ def test_actor_and_temperature_losses_and_diagnostics(actor_modes, critic_modes,
         assert "losses/entropy_penalty" not in metrics
     torch.testing.assert_close(metrics["losses/actor_loss"], loss.detach())
     torch.testing.assert_close(metrics["losses/entropy"], entropy.detach().mean())
-    for new, old, g in zip(actor.parameters(), actor0.parameters(), torch.autograd.grad(loss, list(actor0.parameters())), strict=True):
+    for new, old, g in zip(
+        actor.parameters(), actor0.parameters(), torch.autograd.grad(loss, list(actor0.parameters())), strict=True
+    ):
         torch.testing.assert_close(new.detach(), old.detach() - LR * g)
     # the temperature loss alpha * (H - target): d/d log_alpha = alpha * (mean H - target); alpha follows log_alpha
     h = entropy.detach().mean()
@@ -374,7 +396,9 @@ def test_action_diagnostics_vanish_when_the_policy_is_the_behaviour_policy():
     data = tiny_batch()._replace(actions=torch.tensor([0, 1, 2, 2, 1, 0]))  # the behaviour policy's draw, balanced
     mix = tiny_batch(seed=3, n=3)._replace(actions=torch.tensor([2, 0, 1]))
 
-    _, update_actor = update_steps(args, encoder, None, actor, qf, None, None, torch.optim.SGD(actor.parameters(), lr=0.0))
+    _, update_actor = update_steps(
+        args, encoder, None, actor, qf, None, None, torch.optim.SGD(actor.parameters(), lr=0.0)
+    )
 
     def diagnostics(mix):
         m = update_actor(data, mix)
@@ -546,10 +570,19 @@ class ScriptedGame:
         self.stack = np.concatenate([self.stack[1:], self.frame()[None]])
         done = self.t == len(rewards)
         self.log.append((obs, int(action), reward, self.lives, done))
-        return self.stack.copy(), reward, done and end == "terminated", done and end == "truncated", {"lives": self.lives}
+        return (
+            self.stack.copy(),
+            reward,
+            done and end == "terminated",
+            done and end == "truncated",
+            {"lives": self.lives},
+        )
 
 
-EVAL_EPISODES = [([0.0, 3.0, 0.0, -2.0, 0.0, 5.0, 1.0], {3, 5}, "terminated"), ([1.0, 0.0, 0.0, -1.0, 0.0], {1}, "truncated")]
+EVAL_EPISODES = [
+    ([0.0, 3.0, 0.0, -2.0, 0.0, 5.0, 1.0], {3, 5}, "terminated"),
+    ([1.0, 0.0, 0.0, -1.0, 0.0], {1}, "truncated"),
+]
 
 
 class LearnerEpisodes(gym.Env):
@@ -599,7 +632,9 @@ def test_soft_q_bias_estimate_on_hand_made_episodes(critic_modes, avg_q, monkeyp
     args = tiny_args(critic_modes=critic_modes, critic_i_mix_ratio=mixed, avg_q=avg_q, gamma=GAMMA, n_step=3)
     encoder, _, actor, qf, _ = perturbed_agent(args)
     data, mix = loss_batch(), tiny_batch(seed=2, n=mixed) if mixed else None
-    _, update_actor = update_steps(args, encoder, None, actor, qf, None, None, torch.optim.SGD(actor.parameters(), lr=LR))
+    _, update_actor = update_steps(
+        args, encoder, None, actor, qf, None, None, torch.optim.SGD(actor.parameters(), lr=LR)
+    )
     update_actor(data, mix)
     before = snapshot(encoder, actor, qf)
     env = LearnerEpisodes(EPISODES)
@@ -618,7 +653,9 @@ def test_soft_q_bias_estimate_on_hand_made_episodes(critic_modes, avg_q, monkeyp
         assert len(set(actions.tolist())) > 1  # sampled, not greedy
         if critic_modes[0] == "T":  # normalized with the last Critic-I batch's statistics (its mixed rows included)
             reference = encoder_by_hand(encoder, torch.cat([data.obs, mix.obs]))
-            q = mlp_by_hand(qf.net, torch.cat([reference, features]), "T", reference_rows=len(reference))[:, len(reference) :]
+            q = mlp_by_hand(qf.net, torch.cat([reference, features]), "T", reference_rows=len(reference))[
+                :, len(reference) :
+            ]
         else:
             q = mlp_by_hand(qf.net, features, "E")
         q = q[:, torch.arange(len(actions)), actions].mean(0).numpy()
@@ -626,7 +663,10 @@ def test_soft_q_bias_estimate_on_hand_made_episodes(critic_modes, avg_q, monkeyp
     for e, n in enumerate(EPISODES[:3]):
         r, h = env.rewards[e], ALPHA * entropy[start : start + n]
         for t in range(min(n, 4)):  # G_t: rewards to the episode's end, alpha H at s_{t+3}, s_{t+6}, ... within it
-            returns.append(sum(GAMMA ** (k - t) * r[k] for k in range(t, n)) + sum(GAMMA**k * h[t + k] for k in (3, 6) if t + k < n))
+            returns.append(
+                sum(GAMMA ** (k - t) * r[k] for k in range(t, n))
+                + sum(GAMMA**k * h[t + k] for k in (3, 6) if t + k < n)
+            )
             kept.append(start + t)
         start += n
     returns = np.array(returns)
@@ -647,7 +687,10 @@ def test_soft_q_bias_estimate_restarts_the_game_and_repeats_itself_on_breakout(m
     encoder = sd.Encoder(env.observation_space.shape)
     actor = sd.Actor(encoder.out_dim, env.action_space.n, args.actor_hidden, sd.norm_config(args, args.actor_norm))
     qf = sd.TwinCritic(encoder.out_dim, env.action_space.n, args.critic_hidden, sd.norm_config(args, args.critic_norm))
-    estimates = [sd.estimate_soft_q_bias(encoder, actor, qf, env, ALPHA, step, args, torch.device("cpu")) for step in (10, 10, 11)]
+    estimates = [
+        sd.estimate_soft_q_bias(encoder, actor, qf, env, ALPHA, step, args, torch.device("cpu"))
+        for step in (10, 10, 11)
+    ]
     env.close()
     assert estimates[0] == estimates[1] and estimates[2] != estimates[0]
 
@@ -662,7 +705,10 @@ def test_evaluation_stops_at_the_episode_end_and_no_q_bias_before_critic_i_ran()
     metrics = sd.evaluate(encoder, actor, env, args.eval_episodes, torch.device("cpu"), stop)
     assert env.resets == 1 and len(env.log) == 7 and env.log[-1][-1]  # the first game played to its end, no other
     assert metrics == {"eval/episodic_return": 7.0}
-    assert sd.estimate_soft_q_bias(encoder, actor, qf, LearnerEpisodes(EPISODES), ALPHA, 1, args, torch.device("cpu")) == {}
+    assert (
+        sd.estimate_soft_q_bias(encoder, actor, qf, LearnerEpisodes(EPISODES), ALPHA, 1, args, torch.device("cpu"))
+        == {}
+    )
     qf.critic_i_batch = torch.zeros(BATCH, encoder.out_dim)
     stop.received = None
     env = LearnerEpisodes([3] * 400, on_step=lambda step: setattr(stop, "received", "SIGTERM") if step == 2 else None)
@@ -700,7 +746,9 @@ def record_envs(monkeypatch, log: list, sigterm_in_eval_at: int | None = None) -
     def make_env(env_id, seed, train, *a, **kw):
         made.append(None)
         tag = ["train", "eval", "bias"][len(made) - 1]  # main's order; the Q-bias estimate's env is a training env too
-        return Recorder(MAKE_ENV(env_id, seed, train, *a, **kw), log, tag, sigterm_in_eval_at if tag == "eval" else None)
+        return Recorder(
+            MAKE_ENV(env_id, seed, train, *a, **kw), log, tag, sigterm_in_eval_at if tag == "eval" else None
+        )
 
     monkeypatch.setattr(sd, "make_env", make_env)
 
@@ -798,16 +846,18 @@ def test_loop_storage_at_terminations_and_truncations_and_acting_moves_no_statis
 
 
 def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeypatch):
-    # bugs caught: the target encoder never updated (only qf_target); online and target swapped in a call; tau not
-    # passed through; --target-norm-stats not passed through; a target update before the critic and actor updates;
-    # an optimizer on another flag's learning rate (alpha's Adam on --q-lr); the critic's optimizer without the
-    # encoder's parameters (the critic loss trains the encoder); the target entropy not --target-entropy-ratio * log|A|
-    # (a hard-coded 0.5 or the authors' 0.98, -log|A| as in continuous SAC, or log|A| without the ratio); make_optimizer's
-    # SGD ignoring its lr
+    # bugs caught: the target encoder never updated (only qf_target); online and target swapped in a call;
+    # tau not passed through; --target-norm-stats not passed through; a target update before the critic and
+    # actor updates; an optimizer on another flag's learning rate (alpha's Adam on --q-lr); the critic's
+    # optimizer without the encoder's parameters (the critic loss trains the encoder); the target entropy
+    # not --target-entropy-ratio * log|A| (a hard-coded 0.5 or the authors' 0.98, -log|A| as in continuous
+    # SAC, or log|A| without the ratio); make_optimizer's SGD ignoring its lr
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 40)  # a short Q-bias estimate (tested on its own above)
     events, seen = [], {}
-    real = {name: getattr(sd, name) for name in ("update_steps", "critic_gradients", "actor_gradients", "update_target")}
+    real = {
+        name: getattr(sd, name) for name in ("update_steps", "critic_gradients", "actor_gradients", "update_target")
+    }
 
     def update_steps(nets, optimizers, temperature, args):
         seen.update(nets=nets, optimizers=optimizers, temperature=temperature)
@@ -831,14 +881,19 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
         names = {id(net): name for name, net in seen["nets"]._asdict().items()}
         events.append(f"{names[id(online)]}->{names[id(target)]}")
 
-    for name, spy in (("update_steps", update_steps), ("critic_gradients", critic_gradients), ("actor_gradients", actor_gradients)):
+    for name, spy in (
+        ("update_steps", update_steps),
+        ("critic_gradients", critic_gradients),
+        ("actor_gradients", actor_gradients),
+    ):
         monkeypatch.setattr(sd, name, spy)
     monkeypatch.setattr(sd, "update_target", update_target)
     lrs = dict(q_lr=2e-4, policy_lr=1e-4, alpha_lr=3e-3, autotune=True, target_entropy_ratio=0.7)
     sd.main(tiny_args(**LOOP_ARGS | lrs | dict(tau=0.25, target_norm_stats="soft", total_timesteps=40)))
     assert events == ["critic", "actor", "encoder->encoder_target", "qf->qf_target"] * 5  # steps 30, 32, ..., 38
     nets, optimizers, temperature = seen["nets"], seen["optimizers"], seen["temperature"]
-    assert temperature.target_entropy == pytest.approx(0.7 * math.log(4))  # Breakout's 4 actions (NOOP, FIRE, RIGHT, LEFT)
+    # Breakout's 4 actions (NOOP, FIRE, RIGHT, LEFT)
+    assert temperature.target_entropy == pytest.approx(0.7 * math.log(4))
     for optimizer, params, lr in (
         (optimizers.qf, [*nets.encoder.parameters(), *nets.qf.parameters()], 2e-4),
         (optimizers.actor, nets.actor.parameters(), 1e-4),
@@ -847,7 +902,8 @@ def test_loop_moves_every_target_by_tau_right_after_its_update(tmp_path, monkeyp
         (group,) = optimizer.param_groups
         assert group["lr"] == lr and [id(p) for p in group["params"]] == [id(p) for p in params]
     sgd = sd.make_optimizer([torch.zeros(1, requires_grad=True)], tiny_args(optimizer="sgd"), 0.05)
-    assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05  # --optimizer sgd keeps the flag's rate
+    # --optimizer sgd keeps the flag's rate
+    assert isinstance(sgd, torch.optim.SGD) and sgd.param_groups[0]["lr"] == 0.05
 
 
 def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates_first(tmp_path, monkeypatch):
@@ -858,7 +914,9 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     monkeypatch.setattr(sd, "SOFT_Q_BIAS_STATES", 40)  # a short Q-bias estimate (tested on its own above)
     log = []
     record_envs(monkeypatch, log, sigterm_in_eval_at=3)  # in the first evaluation's first episode
-    args = tiny_args(**LOOP_ARGS | dict(total_timesteps=40, learning_starts=20, eval_freq=20, eval_episodes=2, checkpoint_freq=1000))
+    args = tiny_args(
+        **LOOP_ARGS | dict(total_timesteps=40, learning_starts=20, eval_freq=20, eval_episodes=2, checkpoint_freq=1000)
+    )
     summary = sd.main(args)
     assert summary["status"] == "interrupted" and summary["steps"] == 20
     evaluation = [entry for entry in log if entry[0] == "eval"]
@@ -878,7 +936,8 @@ def test_sigterm_during_evaluation_stops_at_the_episode_end_and_resume_evaluates
     starts = [i for i, entry in enumerate(before) if entry[1] == "reset"]
     assert starts[0] == 0 and len(starts) == 2 and any(before[starts[1] - 1][3:]) and any(before[-1][3:])  # two games
     tags = scalar_tags(run_dir)
-    assert [s for s, _ in tags["eval/episodic_return"]] == [19, 39]  # the cut evaluation, at its own step, then the last
+    # the cut evaluation, at its own step, then the last
+    assert [s for s, _ in tags["eval/episodic_return"]] == [19, 39]
     assert [s for s, _ in tags["diagnostics/q_bias_mean"]] == [19, 39]
 
 
@@ -972,7 +1031,9 @@ def test_range_checks_refuse_before_anything_is_built(flags, sentence, tmp_path,
 def test_range_checks_accept_the_closed_bounds(flag):
     # bug caught: a closed bound made open ("[0, 1]" -> "(0, 1)" for gamma refuses gamma = 1)
     for value in ACCEPTED[flag]:
-        extra = {"critic_i_mix_ratio": {"critic_modes": "TTT"}, "target_entropy_ratio": {"autotune": True}}.get(flag, {})
+        extra = {"critic_i_mix_ratio": {"critic_modes": "TTT"}, "target_entropy_ratio": {"autotune": True}}.get(
+            flag, {}
+        )
         sd.check_args(tiny_args(**{"total_timesteps": 1000, "learning_starts": 10, flag: value} | extra))
 
 
@@ -1025,7 +1086,9 @@ def test_divergence_stops_the_run_with_status_diverged(tmp_path, monkeypatch, ca
         return real_critic_gradients(*a) | {"losses/qf_loss": torch.tensor(float("nan"))}
 
     monkeypatch.setattr(sd, "critic_gradients", exploding_critic_gradients)
-    args = tiny_args(total_timesteps=400, learning_starts=100, buffer_size=500, log_freq=50, eval_episodes=1, max_episode_frames=400)
+    args = tiny_args(
+        total_timesteps=400, learning_starts=100, buffer_size=500, log_freq=50, eval_episodes=1, max_episode_frames=400
+    )
     summary = sd.main(args)
     assert summary["status"] == "diverged" and summary["steps"] == 101 and summary["updates"] == 1
     assert "diverged at step 101" in capsys.readouterr().err

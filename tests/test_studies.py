@@ -108,7 +108,9 @@ def test_lqr_diagnostics_save_landscapes_and_move_no_statistic(tmp_path):
     ddpg.set_mode(qf, "E")
     grid = torch.as_tensor(np.stack([z["s"].ravel(), z["a"].ravel()], 1), dtype=torch.float32)
     with torch.no_grad():
-        np.testing.assert_allclose(qf(grid[:, :1], grid[:, 1:]).numpy().reshape(z["s"].shape), z["q_eval"], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            qf(grid[:, :1], grid[:, 1:]).numpy().reshape(z["s"].shape), z["q_eval"], rtol=1e-5, atol=1e-5
+        )
     q_star_error = np.linalg.norm(z["q_train"] - z["q_star"]) / np.linalg.norm(z["q_star"])  # Critic-I is T
     assert metrics["diagnostics/q_star_error"] == pytest.approx(q_star_error)
     gain = z["policy_s"] @ z["policy_a"] / (z["policy_s"] @ z["policy_s"])
@@ -247,7 +249,10 @@ def test_every_study_expands_to_its_grid_and_parses_with_each_script():
                 if isinstance(field_value, bool):  # a boolean flag is given alone, without a value
                     assert value == "" and field_value, (name, flag)
                 elif isinstance(field_value, tuple):  # a tuple's values are space-separated
-                    assert field_value == tuple(type(v)(x) for v, x in zip(field_value, value.split(), strict=True)), (name, flag)
+                    assert field_value == tuple(type(v)(x) for v, x in zip(field_value, value.split(), strict=True)), (
+                        name,
+                        flag,
+                    )
                 else:
                     assert str(field_value) == value or field_value == type(field_value)(value), (name, flag)
     # a few cells the paper names
@@ -298,8 +303,15 @@ def test_quadruped_run_gets_drqv2s_100k_buffer_in_every_study(capsys, tmp_path):
                 assert flags["buffer-size"] == expected, (name, run.config)
             else:
                 # (the paper's SAC cells name the authors' 1M buffer, their script's value, explicitly)
-                assert name == "buffer-size" or "buffer-size" not in flags or run.script == "sac_mabn.py", (name, run.config)
-    sweep = {r.config: dict(r.flags)["buffer-size"] for r in studies.expand("buffer-size", seeds=(1,)) if r.env_id == "quadruped_run"}
+                assert name == "buffer-size" or "buffer-size" not in flags or run.script == "sac_mabn.py", (
+                    name,
+                    run.config,
+                )
+    sweep = {
+        r.config: dict(r.flags)["buffer-size"]
+        for r in studies.expand("buffer-size", seeds=(1,))
+        if r.env_id == "quadruped_run"
+    }
     assert sorted(set(sweep.values()), key=int) == ["100000", "250000", "500000", "1000000"]
 
 
@@ -326,14 +338,24 @@ def test_appendix_letters_follow_the_paper():
     assert "appendix F's figures" in (ROOT / "benchmark/plot.py").read_text()
     readme = (ROOT / "README.md").read_text()
     assert "| App. F, LQR landscapes |" in readme and "CrossQ actor TT / TE / ET / Origin (App. G)" in readme
-    assert "| App. G, CrossQ actor TT / TE / ET / Origin |" in readme and "| App. D, CrossQ Critic-I T / E / mixdata |" in readme
-    for wrong in ("App. G, LQR", "(App. F) |", "Fig. 5 and App. F", "appendix G's figures", "App. F, CrossQ", "App. D, LQR"):
+    assert (
+        "| App. G, CrossQ actor TT / TE / ET / Origin |" in readme
+        and "| App. D, CrossQ Critic-I T / E / mixdata |" in readme
+    )
+    for wrong in (
+        "App. G, LQR",
+        "(App. F) |",
+        "Fig. 5 and App. F",
+        "appendix G's figures",
+        "App. F, CrossQ",
+        "App. D, LQR",
+    ):
         assert wrong not in readme + (ROOT / "benchmark/plot.py").read_text(), wrong
 
 
 def test_issue_11_checks_have_their_settings():
-    # bug caught: a Grid's own budget ignored by expand (30k-step checks run 100k or 1M), the LQR gamma
-    # left out of lqr-modes, or the actor left in BN in the critic-only LQR configurations (or in maze-networks' critic-BN)
+    # bug caught: a Grid's own budget ignored by expand (30k-step checks run 100k or 1M), the LQR gamma left out of
+    # lqr-modes, or the actor left in BN in the critic-only LQR configurations (or in maze-networks' critic-BN)
     def cells(name):
         runs = studies.expand(name, seeds=(1,))
         return {r.config: dict(r.flags) for r in runs}, {r.env_id for r in runs}, {r.script for r in runs}
@@ -344,7 +366,9 @@ def test_issue_11_checks_have_their_settings():
     assert all(f["total-timesteps"] == "20000" for f in lqr.values())
     assert lqr["Origin"]["actor-norm"] == lqr["Origin"]["critic-norm"] == "none"
     assert (lqr["actor-BN"]["actor-norm"], lqr["actor-BN"]["critic-norm"]) == ("bn", "none")
-    critic_only = {c: (f["critic-modes"], f.get("target-norm-stats")) for c, f in lqr.items() if c.startswith("critic-")}
+    critic_only = {
+        c: (f["critic-modes"], f.get("target-norm-stats")) for c, f in lqr.items() if c.startswith("critic-")
+    }
     assert critic_only == {
         "critic-TTT": ("TTT", None),
         "critic-ETT": ("ETT", None),
@@ -372,13 +396,17 @@ def test_issue_11_checks_have_their_settings():
     }
     assert all(f["actor-modes"] == "TT" and f["actor-norm"] == "bn" for c, f in maze.items() if c != "Origin")
     networks, envs, _ = cells("maze-networks")
-    assert envs == {"Maze-v0"} and all(f["total-timesteps"] == maze["MA-BN"]["total-timesteps"] for f in networks.values())
+    assert envs == {"Maze-v0"} and all(
+        f["total-timesteps"] == maze["MA-BN"]["total-timesteps"] for f in networks.values()
+    )
     assert networks["actor-BN"] == maze["MA-BN"] | {"critic-norm": "none"}
     assert networks["critic-BN"] == maze["MA-BN"] | {"actor-norm": "none"}
 
     pendulum, envs, scripts = cells("pendulum-critic-i")
     assert envs == {"Pendulum-v1"} and scripts == {"ddpg_mabn.py"} and len(studies.expand("pendulum-critic-i")) == 15
-    table_budget = {k: v for r in studies.expand("bn-before-linear", seeds=(1,)) if r.env_id == "Pendulum-v1" for k, v in r.flags}
+    table_budget = {
+        k: v for r in studies.expand("bn-before-linear", seeds=(1,)) if r.env_id == "Pendulum-v1" for k, v in r.flags
+    }
     assert all(f["total-timesteps"] == table_budget["total-timesteps"] == "50000" for f in pendulum.values())
     assert {c: (f.get("critic-modes"), f.get("norm-position")) for c, f in pendulum.items()} == {
         "Critic-I-E": ("ETT", "before-linear"),
@@ -387,7 +415,9 @@ def test_issue_11_checks_have_their_settings():
     }
 
     mix, envs, _ = cells("pendulum-buffer-mix")
-    assert envs == {"Pendulum-v1"} and {c: mix[c] for c in pendulum if c != "Origin"} == {c: pendulum[c] for c in pendulum if c != "Origin"}
+    assert envs == {"Pendulum-v1"} and {c: mix[c] for c in pendulum if c != "Origin"} == {
+        c: pendulum[c] for c in pendulum if c != "Origin"
+    }
     assert {c: f.get("critic-i-mix-ratio") for c, f in mix.items() if f["critic-modes"] == "TTT"} == {
         "Critic-I-T": None,
         **{f"Critic-I-T-buffer_{x}": x for x in ("1", "2", "4", "8")},
@@ -395,8 +425,15 @@ def test_issue_11_checks_have_their_settings():
     assert all(f["norm-position"] == "before-linear" for f in mix.values())
 
     walker, envs, scripts = cells("sac-actor-walker")
-    assert envs == {"Walker2d-v4"} and scripts == {"sac_mabn.py"} and studies.STUDIES["sac-actor-walker"].seeds == (1, 2, 3)
-    assert all((f["total-timesteps"], f["learning-starts"], f["eval-episodes"]) == ("15000", "5000", "5") for f in walker.values())
+    assert (
+        envs == {"Walker2d-v4"}
+        and scripts == {"sac_mabn.py"}
+        and studies.STUDIES["sac-actor-walker"].seeds == (1, 2, 3)
+    )
+    assert all(
+        (f["total-timesteps"], f["learning-starts"], f["eval-episodes"]) == ("15000", "5000", "5")
+        for f in walker.values()
+    )
     assert all(
         {k: v for k, v in f.items() if k not in ("actor-modes", "actor-norm", "eval-episodes")}
         == {k: v for k, v in studies.PAPER_SAC.items() if k not in ("actor-modes", "actor-norm", "eval-episodes")}
@@ -414,7 +451,9 @@ def test_issue_11_checks_have_their_settings():
     assert envs == {"Hopper-v4"} and set(sac) == {"MA-BN", "LN", "Origin"}
     assert all((f["total-timesteps"], f["learning-starts"]) == ("30000", "5000") for f in sac.values())
     crossq, envs, _ = cells("crossq-hopper")
-    assert envs == {"Hopper-v4"} and all((f["total-timesteps"], f["critic-width"]) == ("30000", "256") for f in crossq.values())
+    assert envs == {"Hopper-v4"} and all(
+        (f["total-timesteps"], f["critic-width"]) == ("30000", "256") for f in crossq.values()
+    )
 
 
 def test_runs_get_one_thread_and_the_dry_run_says_so(monkeypatch, tmp_path, capsys):
@@ -434,7 +473,10 @@ def test_runs_get_one_thread_and_the_dry_run_says_so(monkeypatch, tmp_path, caps
     status = studies.Execute()(run, str(tmp_path))
     assert status.startswith("failed (exit 0")  # the fake run wrote no summary
     assert seen["env"]["OMP_NUM_THREADS"] == "1" and seen["env"]["MKL_NUM_THREADS"] == "1"
-    assert seen["cwd"] == studies.run_folder(tmp_path, run) and seen["argv"][1:] == [str(ROOT / run.script), *run.argv()[1:]]
+    assert seen["cwd"] == studies.run_folder(tmp_path, run) and seen["argv"][1:] == [
+        str(ROOT / run.script),
+        *run.argv()[1:],
+    ]
     commands = dry_run_commands(capsys, "sac-hopper", "--out", str(tmp_path))
     assert all(argv[:3] == ["OMP_NUM_THREADS=1", "MKL_NUM_THREADS=1", "python"] for argv in commands.values())
 
@@ -454,7 +496,11 @@ def test_a_folder_made_by_another_command_is_refused_not_reused(tmp_path, capsys
         studies.main(same[:1] + same[3:])  # the full budget now
     assert refused.value.code == 2
     err = capsys.readouterr().err
-    assert "1 run folders hold runs of another command" in err and "--total-timesteps 200 " in err and "use another --out" in err
+    assert (
+        "1 run folders hold runs of another command" in err
+        and "--total-timesteps 200 " in err
+        and "use another --out" in err
+    )
     studies.main(same[:1] + same[3:] + ["--dry-run"])
     assert "[made by another command: refused]" in capsys.readouterr().out
 
@@ -486,7 +532,11 @@ def test_tiny_study_end_to_end_resumes_and_plots(tmp_path):
     lqr_run = next(p.parent for p in summaries if "LQR-v0__TTT__1" in str(p))
     assert list(lqr_run.glob("lqr_landscape_*.npz"))
     tags = scalar_tags(lqr_run)
-    assert "diagnostics/q_star_error" in tags and "diagnostics/policy_gain_error" in tags and "eval/episodic_return" in tags
+    assert (
+        "diagnostics/q_star_error" in tags
+        and "diagnostics/policy_gain_error" in tags
+        and "eval/episodic_return" in tags
+    )
     maze_run = next(p.parent for p in summaries if "Maze-v0" in str(p))
     coverage = [v for _, v in scalar_tags(maze_run)["diagnostics/coverage"]]
     assert 0 < coverage[0] <= coverage[-1] <= 1  # the training episodes' coverage only grows
@@ -494,7 +544,13 @@ def test_tiny_study_end_to_end_resumes_and_plots(tmp_path):
     plotted = run_cli("benchmark/plot.py", str(out), "--last", "1", cwd=tmp_path)
     assert plotted.returncode == 0, plotted.stderr
     plots = out / "plots"
-    for png in ("lqr__ddpg_mabn__rewards.png", "lqr__lqr.png", "lqr__lqr_landscapes.png", "maze__maze.png", "maze__ddpg_mabn__rewards.png"):
+    for png in (
+        "lqr__ddpg_mabn__rewards.png",
+        "lqr__lqr.png",
+        "lqr__lqr_landscapes.png",
+        "maze__maze.png",
+        "maze__ddpg_mabn__rewards.png",
+    ):
         assert (plots / png).stat().st_size > 10_000
     configs, cells = table_cells((plots / "table.md").read_text(), "LQR-v0")
     means = {}
@@ -533,7 +589,9 @@ def test_each_run_is_reported_as_it_ends_not_at_the_end_of_the_study(monkeypatch
 
     class FakeExecutor:
         def submit(self, fn, run, out):
-            return FakeJob(run.config, *{"TTT": (50, "completed"), "ETT": (3, "diverged"), "Origin": (5, "crash")}[run.config])
+            return FakeJob(
+                run.config, *{"TTT": (50, "completed"), "ETT": (3, "diverged"), "Origin": (5, "crash")}[run.config]
+            )
 
     monkeypatch.setattr(studies, "make_executor", lambda out, cluster: FakeExecutor())
     monkeypatch.setattr(studies, "LOCAL_POLL_S", 0)
@@ -571,7 +629,12 @@ def test_table_marks_diverged_runs_and_bolds_the_best(tmp_path):
         scalars = {plot.EVAL: (steps, np.array(returns))}
         return plot.RunData(tmp_path, "s", "ddpg_mabn.py", "Pendulum-v1", config, seed, status, returns[-1], scalars)
 
-    runs = [run("A", 1, [0, 4, 6]), run("A", 2, [0, 2, 2]), run("B", 1, [0, -1, -3], "diverged"), run("B", 2, [1, 1, 1])]
+    runs = [
+        run("A", 1, [0, 4, 6]),
+        run("A", 2, [0, 2, 2]),
+        run("B", 1, [0, -1, -3], "diverged"),
+        run("B", 2, [1, 1, 1]),
+    ]
     configs, cells = table_cells(plot.table(runs, last=2), "Pendulum-v1")
     assert configs == ["A", "B"]
     assert cells[0] == "**3.50 ± 1.50**"  # per run mean of the last 2: 5 and 2
@@ -582,7 +645,16 @@ def test_table_marks_diverged_runs_and_bolds_the_best(tmp_path):
 
 
 def fake_run(
-    root: Path, study: str, script: str, env_id: str, config: str, seed: int, scalars: dict, status="completed", sweep=None, flags=()
+    root: Path,
+    study: str,
+    script: str,
+    env_id: str,
+    config: str,
+    seed: int,
+    scalars: dict,
+    status="completed",
+    sweep=None,
+    flags=(),
 ):
     """A run folder as studies.py leaves it, with tiny TensorBoard events: scalars = tag -> list of (step, value)."""
     from torch.utils.tensorboard import SummaryWriter
@@ -594,7 +666,9 @@ def fake_run(
         for step, value in points:
             writer.add_scalar(tag, value, step)
     writer.close()
-    (run_dir / "config.json").write_text(json.dumps({"script": script, "args": {"env_id": env_id, "exp_name": config, "seed": seed}}))
+    (run_dir / "config.json").write_text(
+        json.dumps({"script": script, "args": {"env_id": env_id, "exp_name": config, "seed": seed}})
+    )
     (run_dir / "summary.json").write_text(
         json.dumps({"status": status, "final_eval_return": scalars.get("eval/episodic_return", [(0, 0)])[-1][1]})
     )
@@ -622,7 +696,10 @@ def test_plot_sweep_a_diff_and_summary_from_fake_runs(tmp_path, monkeypatch):
 
     monkeypatch.setattr(plot, "save", spy_save)
     root = tmp_path / "results"
-    evals = lambda final: [(i * 10, v) for i, v in enumerate([-100.0, -50.0, final - 2, final - 1, final, final + 1, final + 2])]  # noqa: E731
+
+    def evals(final):
+        return [(i * 10, v) for i, v in enumerate([-100.0, -50.0, final - 2, final - 1, final, final + 1, final + 2])]
+
     returns = {}
     for mode in ("T", "E"):
         for batch in ("128", "512"):
@@ -636,10 +713,23 @@ def test_plot_sweep_a_diff_and_summary_from_fake_runs(tmp_path, monkeypatch):
                     "diagnostics/a_var_diff": [(10, 0.1), (20, 0.2)],
                 }
                 flags = (("total-timesteps", "70"), ("batch-size", batch), ("critic-modes", mode + "TT"))
-                fake_run(root, "batch-size", "drqv2_mabn.py", "hopper_hop", config, seed, scalars, sweep="batch-size", flags=flags)
+                fake_run(
+                    root,
+                    "batch-size",
+                    "drqv2_mabn.py",
+                    "hopper_hop",
+                    config,
+                    seed,
+                    scalars,
+                    sweep="batch-size",
+                    flags=flags,
+                )
     for config, errors in (("TTT", (0.9, 0.8, 0.7)), ("ETT", (0.9, 0.2, 0.1))):
         for seed in (1, 2):
-            scalars = {plot.EVAL: evals(-seed), "diagnostics/q_star_error": [(10 * i, e * seed) for i, e in enumerate(errors)]}
+            scalars = {
+                plot.EVAL: evals(-seed),
+                "diagnostics/q_star_error": [(10 * i, e * seed) for i, e in enumerate(errors)],
+            }
             scalars["diagnostics/policy_gain_error"] = [(10 * i, e / 10) for i, e in enumerate(errors)]
             fake_run(
                 root,
@@ -652,7 +742,12 @@ def test_plot_sweep_a_diff_and_summary_from_fake_runs(tmp_path, monkeypatch):
                 status="diverged" if (config, seed) == ("TTT", 2) else "completed",
             )
     written = {p.name for p in plot.main([str(root)])}
-    assert {"batch-size__drqv2_mabn__sweep.png", "batch-size__drqv2_mabn__a_diff.png", "summary.md", "lqr__lqr.png"} <= written
+    assert {
+        "batch-size__drqv2_mabn__sweep.png",
+        "batch-size__drqv2_mabn__a_diff.png",
+        "summary.md",
+        "lqr__lqr.png",
+    } <= written
     assert "lqr__ddpg_mabn__sweep.png" not in written  # lqr is not a sweep
     # the sweep figure: one line per Critic-I mode, x = the batch sizes, y = the mean over seeds of the last-5 means
     lines = figures["batch-size__drqv2_mabn__sweep.png"][1]
@@ -661,7 +756,9 @@ def test_plot_sweep_a_diff_and_summary_from_fake_runs(tmp_path, monkeypatch):
         expected = [[int(b), np.mean([returns[(m, b, s)] for s in (1, 2)])] for b in ("128", "512")]
         np.testing.assert_allclose(lines[f"Critic-I-{m} (2 seeds)"], expected)
     a_diff = figures["batch-size__drqv2_mabn__a_diff.png"][0]
-    assert any(np.allclose(xy, [[10, 0.5], [20, 0.25]]) for xy in a_diff) and any(np.allclose(xy, [[10, 0.1], [20, 0.2]]) for xy in a_diff)
+    assert any(np.allclose(xy, [[10, 0.5], [20, 0.25]]) for xy in a_diff) and any(
+        np.allclose(xy, [[10, 0.1], [20, 0.2]]) for xy in a_diff
+    )
 
     summary = (root / "plots" / "summary.md").read_text()
     assert "| env | config | n | diverged | eval return |\n" in summary  # no diagnostic column where none is logged
@@ -674,8 +771,12 @@ def test_plot_sweep_a_diff_and_summary_from_fake_runs(tmp_path, monkeypatch):
     n, diverged, ret = rows["Critic-I-E-batch512"][:3]
     assert (n, diverged) == ("2", "0") and ret == f"{np.mean([returns[('E', '512', s)] for s in (1, 2)]):.2f} ± 0.50"
     assert rows["TTT"][:2] == ["2", "1"] and rows["TTT"][2] == "-1.50 ± 0.50"
-    assert rows["TTT"][3:] == ["1.05 ± 0.35", "0.07 ± 0"] and rows["ETT"][3:] == ["0.15 ± 0.05", "0.01 ± 0"]  # final values, not first
-    assert plot.series_label("MA-BN-lr1e-4", "1e-4") == "MA-BN" and plot.series_label("Critic-I-T-buffer100000", "100000") == "Critic-I-T"
+    # final values, not first
+    assert rows["TTT"][3:] == ["1.05 ± 0.35", "0.07 ± 0"] and rows["ETT"][3:] == ["0.15 ± 0.05", "0.01 ± 0"]
+    assert (
+        plot.series_label("MA-BN-lr1e-4", "1e-4") == "MA-BN"
+        and plot.series_label("Critic-I-T-buffer100000", "100000") == "Critic-I-T"
+    )
 
 
 def test_plot_leaves_unfinished_runs_out_and_names_them(tmp_path):
@@ -711,7 +812,9 @@ def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic(
     # Critic-III's T and E swapped, T@(s,a) normalizing with Critic-III's own batch instead of the reference one
     check = load_script("benchmark/critic_iii_check.py")
     ddpg = check.load_ddpg()
-    args = ddpg.Args(env_id="LQR-v0", actor_norm="none", critic_norm="bn", critic_hidden=(16,), actor_hidden=(8,), batch_size=32)
+    args = ddpg.Args(
+        env_id="LQR-v0", actor_norm="none", critic_norm="bn", critic_hidden=(16,), actor_hidden=(8,), batch_size=32
+    )
     env = ddpg.make_env("LQR-v0", 0)
     torch.manual_seed(0)
     actor, qf = (
@@ -723,7 +826,8 @@ def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic(
             if "running" in name:
                 b.add_(torch.rand_like(b))
     before = copy.deepcopy(qf.state_dict())
-    s, s2, a = torch.rand(32, 1) * 6 - 2, torch.rand(32, 1) * 2 - 1, torch.rand(32, 1) * 0.2  # batches of other statistics
+    # batches of other statistics
+    s, s2, a = torch.rand(32, 1) * 6 - 2, torch.rand(32, 1) * 2 - 1, torch.rand(32, 1) * 0.2
     out = check.check_batch(ddpg, args, actor, qf, s, s2, a)
     for k, v in qf.state_dict().items():
         torch.testing.assert_close(v, before[k])
@@ -735,7 +839,9 @@ def test_critic_iii_check_compares_the_target_in_t_and_e_and_moves_no_statistic(
             ddpg.set_mode(qf, letter)
             err[letter] = float((qf(s2, a2) - q_star).norm() / q_star.norm())
             qf.load_state_dict(before)
-    assert out["target err T"] == pytest.approx(err["T"], rel=1e-5) and out["target err E"] == pytest.approx(err["E"], rel=1e-5)
+    assert out["target err T"] == pytest.approx(err["T"], rel=1e-5) and out["target err E"] == pytest.approx(
+        err["E"], rel=1e-5
+    )
     assert err["T"] != pytest.approx(err["E"], rel=1e-3)
     same = check.check_batch(ddpg, args, actor, qf, s2, s2, a2)  # Critic-II's batch = Critic-III's: T@(s,a) = T
     assert same["target err T@(s,a)"] == pytest.approx(same["target err T"], rel=1e-5)
@@ -762,9 +868,25 @@ def test_permutation_test_counts_the_splits_and_summary_reports_it(tmp_path):
     root = tmp_path / "results"
     evals = lambda v: [(10, v), (20, v)]  # noqa: E731
     for seed, (ret, cov) in enumerate(((1.0, 0.5), (2.0, 0.5), (3.0, 0.6)), 1):
-        fake_run(root, "maze", "ddpg_mabn.py", "Maze-v0", "Origin", seed, {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]})
+        fake_run(
+            root,
+            "maze",
+            "ddpg_mabn.py",
+            "Maze-v0",
+            "Origin",
+            seed,
+            {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]},
+        )
     for seed, (ret, cov) in enumerate(((11.0, 0.5), (12.0, 0.6), (13.0, 0.5)), 1):
-        fake_run(root, "maze", "ddpg_mabn.py", "Maze-v0", "MA-BN", seed, {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]})
+        fake_run(
+            root,
+            "maze",
+            "ddpg_mabn.py",
+            "Maze-v0",
+            "MA-BN",
+            seed,
+            {plot.EVAL: evals(ret), "diagnostics/coverage": [(20, cov)]},
+        )
     plot.main([str(root), "--baseline", "Origin"])
     summary = (root / "plots" / "summary.md").read_text()
     assert "| config | n | p, eval return | 95% CI, eval return | p, coverage | 95% CI, coverage |" in summary
@@ -818,7 +940,9 @@ def test_summary_train_return_averages_the_episodes_of_the_last_window(tmp_path)
     for config, shift in (("Origin", 0.0), ("LN", 100.0)):
         for seed in (1, 2):
             episodes = [(s, float(s) + shift + seed) for s in (1000, 2000, 4000, 5000, 6000)]  # the run ends at 6000
-            fake_run(root, "hop", "sac_mabn.py", "Hopper-v4", config, seed, {plot.EVAL: [(6000, 1.0)], plot.TRAIN: episodes})
+            fake_run(
+                root, "hop", "sac_mabn.py", "Hopper-v4", config, seed, {plot.EVAL: [(6000, 1.0)], plot.TRAIN: episodes}
+            )
             summary_path = next((root / "hop").glob(f"*{config}__{seed}/runs/*/summary.json"))
             summary_path.write_text(json.dumps(json.loads(summary_path.read_text()) | {"steps": 6000}))
     plot.main([str(root), "--train-window", "2000", "--baseline", "Origin"])
@@ -844,7 +968,11 @@ def test_plot_compare_joins_the_roots_study_and_groups_set_the_lqr_rows(tmp_path
 
     def spy_save(fig, path):
         figures[path.name] = [
-            [(line.get_label(), line.get_color(), line.get_xydata().copy()) for line in ax.lines if not line.get_label().startswith("_")]
+            [
+                (line.get_label(), line.get_color(), line.get_xydata().copy())
+                for line in ax.lines
+                if not line.get_label().startswith("_")
+            ]
             for ax in fig.axes
         ]
         return save(fig, path)
@@ -859,7 +987,15 @@ def test_plot_compare_joins_the_roots_study_and_groups_set_the_lqr_rows(tmp_path
                 "diagnostics/policy_gain_error": [(10, 0.5), (20, 0.4)],
             }
             fake_run(tmp_path / study, study, "ddpg_mabn.py", "LQR-v0", config, seed, scalars)
-    argv = [str(tmp_path / "smooth" / "smooth"), "--compare", str(tmp_path / "modes" / "modes"), "--configs", "ETT", "ETT+smooth", "TTT"]
+    argv = [
+        str(tmp_path / "smooth" / "smooth"),
+        "--compare",
+        str(tmp_path / "modes" / "modes"),
+        "--configs",
+        "ETT",
+        "ETT+smooth",
+        "TTT",
+    ]
     written = {p.name for p in plot.main([*argv, "--groups", "ETT,ETT+smooth", "TTT", "--baseline", "ETT"])}
     assert "smooth__lqr.png" in written and "modes__lqr.png" not in written
     axes = figures["smooth__lqr.png"]  # two rows of (Q* error, gain error, cost, legend)
@@ -878,7 +1014,10 @@ def test_plot_compare_joins_the_roots_study_and_groups_set_the_lqr_rows(tmp_path
     fake_run(tmp_path / "smooth", "smooth", "ddpg_mabn.py", "LQR-v0", "Origin", 1, {plot.EVAL: [(10, -1.0)]})
     with pytest.raises(SystemExit):  # Origin's seed 1 in both folders
         plot.main([*argv[:3], "--configs", "Origin"])
-    assert "runs of the same configuration and seed in two folders: [('ddpg_mabn.py', 'LQR-v0', 'Origin', 1)]" in capsys.readouterr().err
+    assert (
+        "runs of the same configuration and seed in two folders: [('ddpg_mabn.py', 'LQR-v0', 'Origin', 1)]"
+        in capsys.readouterr().err
+    )
     with pytest.raises(SystemExit):  # a group names a configuration no run has
         plot.main([*argv, "--groups", "ETT,ETT-smooth"])
     assert "--groups: no run of ETT-smooth" in capsys.readouterr().err

@@ -14,7 +14,10 @@ from tiny_runs import MODULES, TINY, run, run_as_main
 # per optimizer main builds: the objects whose parameters it trains, the flag of its learning rate and its Adam beta1
 # (a flag, or the fixed value the flag's help names; None: not Adam)
 OPTIMIZERS = {
-    "ddpg_mabn.py": {"actor_optimizer": (("actor",), "learning_rate", 0.9), "q_optimizer": (("qf",), "learning_rate", 0.9)},
+    "ddpg_mabn.py": {
+        "actor_optimizer": (("actor",), "learning_rate", 0.9),
+        "q_optimizer": (("qf",), "learning_rate", 0.9),
+    },
     "sac_mabn.py": {
         "actor_optimizer": (("actor",), "policy_lr", "adam_beta1"),
         "q_optimizer": (("qf",), "q_lr", "adam_beta1"),
@@ -50,7 +53,9 @@ def test_each_optimizer_main_builds_gets_its_parameters_learning_rate_and_betas(
     # temperature's Adam too; --policy-lr and --q-lr swapped, or the temperature's rate from the wrong flag; an
     # optimizer over the wrong network, or without the encoder that the critic loss trains
     args = MODULES[script].Args()
-    flags = {k: v for k, v in LRS.items() if hasattr(args, k)} | ({"adam_beta1": 0.5} if hasattr(args, "adam_beta1") else {})
+    flags = {k: v for k, v in LRS.items() if hasattr(args, k)} | (
+        {"adam_beta1": 0.5} if hasattr(args, "adam_beta1") else {}
+    )
     flags |= {"autotune": True} if hasattr(args, "autotune") else {}
     built = {}
     assert run(script, monkeypatch, tmp_path, capsys, built, **flags)["summary"]["status"] == "completed"
@@ -94,7 +99,9 @@ def test_buffer_x_main_samples_reaches_critic_i(script, monkeypatch, tmp_path, c
     monkeypatch.setattr(getattr(m, buffer_class), "sample", sample)
     monkeypatch.setattr(m, "update_steps", update_steps)
     built = {}
-    fingerprint = run(script, monkeypatch, tmp_path, capsys, built, batch_size=4, critic_modes="TTT", critic_i_mix_ratio=2)
+    fingerprint = run(
+        script, monkeypatch, tmp_path, capsys, built, batch_size=4, critic_modes="TTT", critic_i_mix_ratio=2
+    )
     assert fingerprint["summary"]["status"] == "completed" and handed
     for buffer_x in handed:  # each actor update got rows that main sampled from the buffer for it, batch_size // 2
         assert buffer_x is not None and any(buffer_x is s for s in samples) and len(buffer_x.obs) == 2
@@ -115,7 +122,8 @@ def test_the_soft_q_bias_estimate_gets_the_temperature_the_run_has_now(script, m
         return real(*args, **kwargs)
 
     monkeypatch.setattr(m, "estimate_soft_q_bias", estimate)
-    flags = dict(autotune=True, eval_freq=TINY[script]["total_timesteps"] - 1)  # two evaluations, the temperature moving
+    # two evaluations, the temperature moving
+    flags = dict(autotune=True, eval_freq=TINY[script]["total_timesteps"] - 1)
     assert run(script, monkeypatch, tmp_path, capsys, built, **flags)["summary"]["status"] == "completed"
     assert len(seen) == 2
     for handed, current in seen:

@@ -22,7 +22,10 @@ import torch
 import tyro
 from conftest import ROOT, load_script
 
-MODULES = {name: load_script(name) for name in ("ddpg_mabn.py", "sac_mabn.py", "crossq_mabn.py", "drqv2_mabn.py", "sdsac_mabn.py")}
+MODULES = {
+    name: load_script(name)
+    for name in ("ddpg_mabn.py", "sac_mabn.py", "crossq_mabn.py", "drqv2_mabn.py", "sdsac_mabn.py")
+}
 MAKE_ENV = {name: m.make_env for name, m in MODULES.items() if hasattr(m, "make_env")}  # before any stand-in
 
 
@@ -249,13 +252,16 @@ def install(monkeypatch, tmp_path, script: str, namespace: dict | None = None) -
 
     monkeypatch.setattr(torch, "compile", compile)
     if "SOFT_Q_BIAS_STATES" in target:
-        monkeypatch.setitem(target, "SOFT_Q_BIAS_STATES", 4)  # the soft Q-bias estimate on 4 states (tested in full elsewhere)
+        # the soft Q-bias estimate on 4 states (tested in full elsewhere)
+        monkeypatch.setitem(target, "SOFT_Q_BIAS_STATES", 4)
     if script == "drqv2_mabn.py":
         monkeypatch.setattr(FakePixelEnv, "made", record["made"])
         monkeypatch.setitem(target, "PixelEnv", FakePixelEnv)
         monkeypatch.setitem(target, "check_rendering", lambda: None)  # an EGL context per run; test_drqv2.py checks it
         # the video's frames, not the file (ffmpeg: a tenth of a second; test_drqv2.py writes one)
-        monkeypatch.setattr(target["imageio"], "mimsave", lambda path, frames, **kw: record["videos"].append((path, len(frames))))
+        monkeypatch.setattr(
+            target["imageio"], "mimsave", lambda path, frames, **kw: record["videos"].append((path, len(frames)))
+        )
     elif script == "sdsac_mabn.py":
         monkeypatch.setitem(target, "make_env", fake_atari_env(record["made"]))
     else:
@@ -274,7 +280,9 @@ def tiny_args(script: str, **flags):
     return m.Args(**TINY[script] | COMMON | flags)
 
 
-def run(script: str, monkeypatch, tmp_path, capsys, built: dict | None = None, reference: dict | None = None, **flags) -> dict:
+def run(
+    script: str, monkeypatch, tmp_path, capsys, built: dict | None = None, reference: dict | None = None, **flags
+) -> dict:
     """One tiny run of `script` with `flags` over TINY and COMMON: its fingerprint, or {"refused": message}. "setup" is
     the part fixed when training starts (what main built, and handed to the environments, wandb and torch.compile).
     Where the run differs from `reference` at its setup or at a logged value it stops there, its fingerprint
