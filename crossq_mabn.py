@@ -22,9 +22,7 @@ the T passes whose running statistics it keeps: the critic's once per critic upd
 actor's once per actor update with Actor-I in T (300k critic updates at policy delay 3), or, for an actor whose
 Actor-I runs in E, once per T Actor-II. Here every T pass moves the running statistics, but a T Critic-I, and a T
 Actor-II beside a T Actor-I, do not count (the authors' code drops their updates).
-Initialization departs from CrossQ's: its flax Dense layers (CrossQ's, SBX's and the authors' code) start with
-lecun-normal weights and zero biases; here PyTorch's nn.Linear default (uniform weights and biases, a third of that
-weight variance), as EnsembleLinear is shared by all five scripts and changing it would change every archived run.
+Initialization is PyTorch's nn.Linear default, not flax's lecun-normal (README, "Kept as the archived runs had it").
 """
 
 import json
@@ -63,7 +61,8 @@ class Args:
     cuda: bool = True
     """use CUDA when it is available"""
     compile: bool = False
-    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait for it)"""
+    """compile each update step's passes, losses and gradients into one torch.compile graph (the first updates wait
+    for it)"""
     cudagraphs: bool = False
     """with --compile on CUDA: record each whole update step, optimizer step included, as a CUDA graph and replay it
     (under brn, once BatchRenorm's warm-up has passed)"""
@@ -156,7 +155,11 @@ class Args:
 
 def env_generators(env: gym.Env, eval_env: gym.Env) -> dict[str, np.random.Generator]:
     """The numpy Generators of the environments, which a checkpoint saves besides the global RNGs."""
-    return {"env": env.unwrapped.np_random, "action_space": env.action_space.np_random, "eval_env": eval_env.unwrapped.np_random}
+    return {
+        "env": env.unwrapped.np_random,
+        "action_space": env.action_space.np_random,
+        "eval_env": eval_env.unwrapped.np_random,
+    }
 
 
 def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: int = 1) -> gym.Env:
@@ -167,6 +170,18 @@ def make_env(env_id: str, seed: int, video_dir: str | None = None, video_every: 
     env = gym.wrappers.RecordEpisodeStatistics(env)
     env.action_space.seed(seed)
     return env
+
+
+def env_note(args: Args) -> str:
+    """The startup line's word on the env's version: the MuJoCo tasks are the v4 ones because the paper ran those
+    (README), though gymnasium calls v4 out of date (a warning that show_warnings_once leaves out)."""
+    spec = gym.spec(args.env_id)
+    if spec.version == 4 and str(spec.entry_point).startswith("gymnasium.envs.mujoco"):
+        return (
+            f"{args.env_id}: MuJoCo v4, the version the paper ran "
+            "(gymnasium's warning that v4 is out of date is not shown)"
+        )
+    return ""
 
 
 # CrossQ clips the log std to [-20, 2] (a hard clip, as SAC's original code; not CleanRL's tanh rescaling)
@@ -195,7 +210,9 @@ class Actor(nn.Module):
         else:
             noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         u = mean + log_std.exp() * noise
-        log_prob = -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi) - 2 * (math.log(2) - u - F.softplus(-2 * u))
+        log_prob = (
+            -0.5 * noise.square() - log_std - 0.5 * math.log(2 * math.pi) - 2 * (math.log(2) - u - F.softplus(-2 * u))
+        )
         return torch.tanh(u), log_prob.sum(-1)
 
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
@@ -225,8 +242,9 @@ class TwinCritic(nn.Module):
         return self.net(torch.cat([obs, actions], dim=1))[..., 0]
 
     def critic_i_q(self, obs: torch.Tensor, actions: torch.Tensor, letter: str) -> torch.Tensor:
-        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        """Q_k(s, a) of both critics [2, B] as Critic-I computes them, moving no running statistic: in E
+        with the running statistics, in T with the batch statistics of the last Critic-I batch (the Q the
+        actor was trained on)."""
         x = torch.cat([obs, actions], dim=1)
         if letter == "T":
             return self.net.with_batch_stats(x, self.critic_i_batch)[..., 0]
@@ -290,10 +308,9 @@ def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
 
 
 def norm_config(args: Args, kind: NormKind) -> "NormConfig":
-    # BatchRenorm's warm-up counts updates, which update_steps' update_critic and update_actor count (count_warmup)
-    return NormConfig(
-        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax, "updates"
-    )
+    # BatchRenorm's warm-up counts updates, which main's loop counts (warmup_counted)
+    brn = (args.brn_warmup_steps, args.brn_rmax, args.brn_dmax, "updates")
+    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, *brn)
 
 
 class Nets(NamedTuple):
@@ -319,21 +336,21 @@ def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -
     with torch.no_grad():
         # Actor-II: the current policy's next action. (The authors' mode-study code keeps a T-mode Actor-II's
         # running-statistics update only when Actor-I is E; here every T pass moves them, as DESIGN.md says.)
-        set_mode(actor, args.actor_modes[1])
+        set_mode(actor, args.actor_modes[1], "Actor-II")
         next_actions, next_log_pi = actor.sample(data.next_obs)
     if args.critic_modes[1:] == "TT":
         # Critic-II + Critic-III: CrossQ's joint pass. One forward on [(s_t, a_t); (s_{t+1}, a_{t+1})], so the
         # batch statistics span both halves; split afterwards, the target half detached (no target network).
-        set_mode(qf, "T")
+        set_mode(qf, "T", "Critic-II+III")
         q, next_q = qf(torch.cat([data.obs, data.next_obs]), torch.cat([data.actions, next_actions])).chunk(2, dim=1)
         next_q = next_q.detach()
     else:
         with torch.no_grad():
             # Critic-III: the same critics on (s_{t+1}, a_{t+1}), a pass of their own
-            set_mode(qf, args.critic_modes[2])
+            set_mode(qf, args.critic_modes[2], "Critic-III")
             next_q = qf(data.next_obs, next_actions)
         # Critic-II: both critics on the buffer's (s_t, a_t)
-        set_mode(qf, args.critic_modes[1])
+        set_mode(qf, args.critic_modes[1], "Critic-II")
         q = qf(data.obs, data.actions)
     # soft target y = r + gamma * (1 - done) * (min_k Q_k(s', a') - alpha log pi(a'|s')); CrossQ's loss is
     # 0.5 * the squared error, averaged over the batch and summed over the two critics
@@ -343,18 +360,20 @@ def critic_gradients(data: Batch, nets: Nets, alpha: torch.Tensor, args: Args) -
     return {"losses/qf_loss": qf_loss.detach(), "losses/qf_values": q.detach().mean()}
 
 
-def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature: Temperature, args: Args) -> dict[str, torch.Tensor]:
+def actor_gradients(
+    data: Batch, buffer_x: Batch | None, nets: Nets, temperature: Temperature, args: Args
+) -> dict[str, torch.Tensor]:
     """The actor update's passes (Actor-I, Critic-I), the actor and temperature losses and their gradients."""
     actor, qf = nets
     log_alpha, alpha, target_entropy = temperature
     # Actor-I: a'_t ~ pi(s_t), reparameterized
-    set_mode(actor, args.actor_modes[0])
+    set_mode(actor, args.actor_modes[0], "Actor-I")
     pi, log_pi = actor.sample(data.obs)
     # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only
     # shape the batch statistics. Only the actor's parameters get gradients (backward(inputs=...)),
     # so autograd skips the critic's weight gradients. (The authors' code drops the running-statistics
     # update of a T-mode Critic-I pass; here a T pass always moves them, as in every script.)
-    set_mode(qf, args.critic_modes[0])
+    set_mode(qf, args.critic_modes[0], "Critic-I")
     obs, actions = data.obs, pi
     if buffer_x is not None:
         obs, actions = torch.cat([obs, buffer_x.obs]), torch.cat([pi, buffer_x.actions])
@@ -379,28 +398,33 @@ def actor_gradients(data: Batch, buffer_x: Batch | None, nets: Nets, temperature
     return metrics | {"losses/alpha_loss": alpha_loss.detach()}
 
 
+def warmup_counted(nets: Nets, args: Args) -> tuple[tuple[nn.Module, ...], tuple[nn.Module, ...]]:
+    """The networks whose BatchRenorm warm-up one critic update, and one actor update, advance by a step. CrossQ's code
+    counts a step in the T passes whose running statistics it keeps (the docstring at the top): Critic-II/III's for the
+    critic, Actor-I's for the actor, and Actor-II's only for an actor whose Actor-I runs in E (the authors' _train
+    keeps a T Actor-II's update only then)."""
+    critic = ((nets.qf,) if "T" in args.critic_modes[1:] else ()) + ((nets.actor,) if args.actor_modes == "ET" else ())
+    return critic, (nets.actor,) if args.actor_modes[0] == "T" else ()
+
+
 def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, args: Args, backend: str = "inductor"):
     """The two update steps main calls, update_critic(data) and update_actor(data, buffer_x): each zeroes the
-    gradients, computes them, steps its optimizers and counts BatchRenorm's warm-up. The one place where --compile and
+    gradients, computes them and steps its optimizers. The one place where --compile and
     --cudagraphs act: under --compile each step's gradients function is one torch.compile graph, and the optimizers
     step eagerly around it (dynamo cannot trace them without a graph break); under --cudagraphs each whole step is a
     CUDA graph, recorded on the call cudagraph_warmups names and replayed after that. backend: torch.compile's (the
     tests compile with lighter ones)."""
     critic_grads, actor_grads = critic_gradients, actor_gradients
     if args.compile:
-        critic_grads, actor_grads = compile_gradients(critic_gradients, backend), compile_gradients(actor_gradients, backend)
+        critic_grads, actor_grads = (
+            compile_gradients(critic_gradients, backend),
+            compile_gradients(actor_gradients, backend),
+        )
 
     def update_critic(data: Batch) -> dict[str, torch.Tensor]:
         optimizers.qf.zero_grad(set_to_none=True)
         metrics = critic_grads(data, nets, temperature.alpha, args)
         optimizers.qf.step()
-        # BatchRenorm's warm-up counts the T passes whose running statistics CrossQ's code keeps (see the docstring at
-        # the top): the critic's Critic-II/III here, and Actor-II for an actor whose Actor-I runs in E (the authors'
-        # _train keeps a T Actor-II's update only then)
-        if "T" in args.critic_modes[1:]:
-            count_warmup(nets.qf)
-        if args.actor_modes == "ET":
-            count_warmup(nets.actor)
         return metrics
 
     def update_actor(data: Batch, buffer_x: Batch | None) -> dict[str, torch.Tensor]:
@@ -409,8 +433,6 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
             optimizers.alpha.zero_grad(set_to_none=True)
         metrics = actor_grads(data, buffer_x, nets, temperature, args)
         optimizers.actor.step()
-        if args.actor_modes[0] == "T":  # the actor's warm-up counts its own updates (see update_critic)
-            count_warmup(nets.actor)
         if optimizers.alpha is not None:
             optimizers.alpha.step()
             temperature.alpha.copy_(temperature.log_alpha.detach().exp())
@@ -422,7 +444,7 @@ def update_steps(nets: Nets, optimizers: Optimizers, temperature: Temperature, a
         critic_warmup, actor_warmup = cudagraph_warmups(args)
         update_critic = CudaGraphModule(update_critic, warmup=critic_warmup)
         update_actor = CudaGraphModule(update_actor, warmup=actor_warmup)
-    return update_critic, update_actor
+    return show_first_update(nets, update_critic, update_actor, compiled=args.compile)
 
 
 def compile_gradients(gradients, backend: str = "inductor"):
@@ -446,7 +468,9 @@ def cudagraph_warmups(args: Args) -> tuple[int, int]:
 
 
 @torch.no_grad()
-def evaluate(actor: Actor, env: gym.Env, episodes: int, device: torch.device, stop: "StopSignals | None" = None) -> dict[str, float]:
+def evaluate(
+    actor: Actor, env: gym.Env, episodes: int, device: torch.device, stop: "StopSignals | None" = None
+) -> dict[str, float]:
     """Deterministic episodes, every network in E mode: their mean return. A stop signal ends the evaluation at the
     next episode's end. (The Q bias is estimate_soft_q_bias's, on episodes of its own.)"""
     set_mode(actor, "E")
@@ -455,7 +479,11 @@ def evaluate(actor: Actor, env: gym.Env, episodes: int, device: torch.device, st
         obs, _ = env.reset()
         ret, done = 0.0, False
         while not done:
-            action = actor.deterministic(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])[0].cpu().numpy()
+            action = (
+                actor.deterministic(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None])[0]
+                .cpu()
+                .numpy()
+            )
             obs, reward, terminated, truncated, _ = env.step(unscale_action(env.action_space, action))
             ret += float(reward)
             done = terminated or truncated
@@ -467,7 +495,14 @@ def evaluate(actor: Actor, env: gym.Env, episodes: int, device: torch.device, st
 
 @torch.no_grad()
 def estimate_soft_q_bias(
-    actor: Actor, qf: TwinCritic, env: gym.Env, alpha: float, step: int, args: Args, device: torch.device, stop: "StopSignals | None" = None
+    actor: Actor,
+    qf: TwinCritic,
+    env: gym.Env,
+    alpha: float,
+    step: int,
+    args: Args,
+    device: torch.device,
+    stop: "StopSignals | None" = None,
 ) -> dict[str, float]:
     """REDQ's Q bias of the soft critic at an evaluation, with the authors' returns (soft_returns' same_step: r_t paired
     with a_t's own bonus, as their port; REDQ's G_t holds a_{t+1}'s on): stochastic episodes on an env
@@ -489,7 +524,9 @@ def estimate_soft_q_bias(
         obs, _ = env.reset(seed=env_seed if n == 0 else None)
         rewards, log_pis, done = [], [], False
         while not done:
-            action, log_pi = actor.sample(torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None], generator)
+            action, log_pi = actor.sample(
+                torch.as_tensor(obs, dtype=torch.get_default_dtype(), device=device)[None], generator
+            )
             if len(rewards) < SOFT_Q_BIAS_CUTOFF:
                 all_obs.append(obs.ravel())
                 all_actions.append(action[0])  # in [-1, 1], as the critic sees actions
@@ -509,13 +546,11 @@ def estimate_soft_q_bias(
 
 def main(args: Args) -> dict:
     """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    run = Run(args)  # --resume, check_args, the run directory and TensorBoard, seeding (the pasted run block, below)
+    run = Run(args, check_args, inert_flags, package_versions, env_note)  # the run block: --resume, checks, seeding
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = make_env(args.env_id, args.seed)
-    # the evaluation env is seeded seed + 10_000 once, apart from training's; the authors' EvalCallback reseeds theirs
-    # before every evaluation with seed_list[n_calls], a list drawn by jax.random.randint(PRNGKey(seed), ...), and
-    # also evaluates at its first call. Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
     eval_env = make_env(args.env_id, args.seed + 10_000, run.video_dir, args.eval_episodes)
     bias_env = make_env(args.env_id, args.seed + 20_000)  # the Q-bias estimate's episodes (reseeded at each evaluation)
 
@@ -523,7 +558,9 @@ def main(args: Args) -> dict:
     qf = TwinCritic(env, args.critic_width, norm_config(args, args.critic_norm)).to(device)
     nets = Nets(actor, qf)
     log_alpha = torch.tensor(math.log(args.alpha), device=device, requires_grad=True)
-    temperature = Temperature(log_alpha, log_alpha.detach().exp(), target_entropy=-float(math.prod(env.action_space.shape)))
+    temperature = Temperature(
+        log_alpha, log_alpha.detach().exp(), target_entropy=-float(math.prod(env.action_space.shape))
+    )
     capturable = args.cudagraphs and torch.cuda.is_available()  # see make_optimizer
     optimizers = Optimizers(
         actor=make_optimizer(actor.parameters(), args, args.policy_lr),
@@ -531,15 +568,21 @@ def main(args: Args) -> dict:
         # CrossQ: the temperature learns at the actor's rate
         alpha=torch.optim.Adam([log_alpha], lr=args.policy_lr, capturable=capturable) if args.autotune else None,
     )
-    rb = ReplayBuffer(args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device)
+    rb = ReplayBuffer(
+        args.buffer_size, math.prod(env.observation_space.shape), math.prod(env.action_space.shape), device
+    )
     update_critic, update_actor = update_steps(nets, optimizers, temperature, args)  # eager, --compile or --cudagraphs
+    critic_counts, actor_counts = warmup_counted(nets, args)  # whose BatchRenorm warm-up each update advances
 
-    saved = {"actor": actor, "qf": qf, "q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}  # what a checkpoint holds
-    saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha} | ({"alpha_optimizer": optimizers.alpha} if args.autotune else {})
+    # what a checkpoint holds
+    saved = {"actor": actor, "qf": qf, "q_optimizer": optimizers.qf, "actor_optimizer": optimizers.actor}
+    saved |= {"log_alpha": log_alpha, "alpha": temperature.alpha} | (
+        {"alpha_optimizer": optimizers.alpha} if args.autotune else {}
+    )
     saved |= {"buffer": rb}
     run.resume(saved, env_generators(env, eval_env))  # under --resume: all of it as the checkpoint saved it
-    obs, _ = env.reset(seed=None if run.resumed else args.seed)  # a resumed env's RNG goes on as saved; its episode restarts
-    metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
+    # a resumed env's RNG goes on as saved; its episode restarts
+    obs, _ = env.reset(seed=None if run.resumed else args.seed)
 
     def evaluation() -> dict[str, float]:
         result = evaluate(actor, eval_env, args.eval_episodes, device, run.stop)
@@ -575,13 +618,16 @@ def main(args: Args) -> dict:
             # ALGO LOGIC: training (from step learning_starts on); the actor every --policy-delay critic updates
             if global_step >= args.learning_starts:
                 data = rb.sample(args.batch_size)
-                metrics |= update_critic(data)
-                run.summary["updates"] += 1
-                if run.summary["updates"] % args.policy_delay == 0:
-                    buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
-                    metrics |= update_actor(data, buffer_x)
+                run.metrics |= update_critic(data)
+                count_warmup(*critic_counts)  # BatchRenorm's warm-up counts updates, as CrossQ's code (warmup_counted)
+                if run.count_update() % args.policy_delay == 0:
+                    buffer_x = (
+                        rb.sample(args.batch_size // args.critic_i_mix_ratio) if args.critic_i_mix_ratio else None
+                    )
+                    run.metrics |= update_actor(data, buffer_x)
+                    count_warmup(*actor_counts)
                 if global_step % args.log_freq == 0 or global_step == args.total_timesteps - 1:
-                    run.log_metrics(global_step, metrics | {"losses/alpha": temperature.alpha})
+                    run.log_metrics(global_step, {"losses/alpha": temperature.alpha})
 
             if run.evaluation_due():  # every --eval-freq steps, and after the last
                 run.log_evaluation(evaluation())
@@ -594,23 +640,22 @@ def main(args: Args) -> dict:
     return run.summary
 
 
-class ConfigError(ValueError):
-    """A bad command-line value; its message is one sentence for the user."""
-
-
 def check_args(args: Args) -> None:
     """Refuse bad input before anything is built."""
     if args.actor_modes not in ActorModes.__args__:
         raise ConfigError(f"--actor-modes must be one of {', '.join(ActorModes.__args__)}, got {args.actor_modes!r}.")
     if args.critic_modes not in CriticModes.__args__:
-        raise ConfigError(f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}.")
+        raise ConfigError(
+            f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}."
+        )
     for flag, kind in (("--actor-norm", args.actor_norm), ("--critic-norm", args.critic_norm)):
         if kind not in NormKind.__args__:
             raise ConfigError(f"{flag} must be one of {', '.join(NormKind.__args__)}, got {kind!r}.")
     batch_norms = {"bn", "brn"} & {args.actor_norm, args.critic_norm}
     if args.batch_size < 2 and batch_norms:
         raise ConfigError(
-            f"--batch-size {args.batch_size} is too small for {'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
+            f"--batch-size {args.batch_size} is too small for "
+            f"{'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
         )
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be positive, got {args.batch_size}.")
@@ -619,15 +664,18 @@ def check_args(args: Args) -> None:
     if args.critic_i_mix_ratio > 0:
         if args.critic_modes[0] != "T" or args.critic_norm not in ("bn", "brn"):
             raise ConfigError(
-                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn and Critic-I in T mode (--critic-modes T..)."
+                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn "
+                "and Critic-I in T mode (--critic-modes T..)."
             )
         if args.batch_size // args.critic_i_mix_ratio < 1:
             raise ConfigError(
-                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of at most --batch-size {args.batch_size}."
+                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of "
+                f"at most --batch-size {args.batch_size}."
             )
     if args.learning_starts >= args.total_timesteps:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps}, or no update would ever run."
+            f"--learning-starts {args.learning_starts} must be below "
+            f"--total-timesteps {args.total_timesteps}, or no update would ever run."
         )
     for flag, value in (
         ("--buffer-size", args.buffer_size),
@@ -640,7 +688,9 @@ def check_args(args: Args) -> None:
         if value < 1:
             raise ConfigError(f"{flag} must be positive, got {value}.")
     if args.checkpoint_freq < 0:
-        raise ConfigError(f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}.")
+        raise ConfigError(
+            f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}."
+        )
     for flag, value, interval in (
         ("--seed", args.seed, "[0, inf)"),
         ("--learning-starts", args.learning_starts, "[0, inf)"),
@@ -680,26 +730,33 @@ def check_args(args: Args) -> None:
             raise ConfigError(f"--actor-hidden widths must be positive, got {width}.")
     if args.env_id not in gym.registry:
         raise ConfigError(
-            f"unknown --env-id {args.env_id!r}; gymnasium.pprint_registry() lists the valid ids (e.g. Hopper-v4, Humanoid-v4)."
+            f"unknown --env-id {args.env_id!r}; gymnasium.pprint_registry() "
+            "lists the valid ids (e.g. Hopper-v4, Humanoid-v4)."
         )
     probe = gym.make(args.env_id)
     space = probe.action_space
     probe.close()
     if not isinstance(space, gym.spaces.Box):
         raise ConfigError(
-            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (for discrete actions, sdsac_mabn.py trains on Atari games: --env-id ALE/<Game>-v5)."
+            f"{args.env_id} has a {type(space).__name__} action space; this script needs continuous (Box) actions (for "
+            "discrete actions, sdsac_mabn.py trains on Atari games: --env-id ALE/<Game>-v5)."
         )
     if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
         raise ConfigError(
-            f"{args.env_id} has unbounded actions; the policy's tanh output in [-1, 1] is rescaled to the action bounds, so they must be finite."
+            f"{args.env_id} has unbounded actions; the policy's tanh output in [-1, 1] is rescaled to the action "
+            "bounds, so they must be finite."
         )
     if args.cudagraphs and not args.compile:
         raise ConfigError("--cudagraphs replays the compiled update steps: give --compile too.")
     if args.cudagraphs and not (args.cuda and torch.cuda.is_available()):
-        raise ConfigError("--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given).")
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+        raise ConfigError(
+            "--cudagraphs records CUDA graphs and needs a CUDA device (none is available, or --no-cuda was given)."
+        )
+    # Actor-I and Actor-II are the only T passes of the actor
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):
         print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass "
+            "normalizes with their initial values.",
             file=sys.stderr,
         )
 
@@ -736,7 +793,7 @@ def package_versions() -> dict[str, str]:
 # the batch without a copy. A plain network is an ensemble of one.
 @dataclass(frozen=True)
 class NormConfig:
-    kind: NormKind = "bn"
+    kind: Literal["none", "bn", "brn", "ln"] = "bn"
     position: Literal["after-linear", "before-linear"] = "after-linear"
     momentum: float | None = None  # None: 0.1 for bn, CrossQ's 0.01 for brn
     eps: float | None = None  # None: 1e-5 for bn, CrossQ's 1e-3 for brn
@@ -785,8 +842,9 @@ class MemberBatchNorm(nn.BatchNorm1d):
 
 
 def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor | None, eps: float):
-    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a group norm
-    with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached, [members * features]."""
+    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a
+    group norm with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached,
+    [members * features]."""
     c, n = x.shape[0] * x.shape[1], x.shape[2]
     if torch.compiler.is_compiling():  # the same math as plain ops, which inductor fuses; its group norm runs slower
         var, mean = torch.var_mean(x.reshape(c, n), dim=1, unbiased=False, keepdim=True)
@@ -811,7 +869,14 @@ class BatchRenorm(MemberBatchNorm):
     """
 
     def __init__(
-        self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float, counts_forwards: bool = True
+        self,
+        features: int,
+        momentum: float,
+        eps: float,
+        warmup_steps: int,
+        rmax: float,
+        dmax: float,
+        counts_forwards: bool = True,
     ):
         super().__init__(features, eps=eps, momentum=momentum)
         self.warmup_steps, self.rmax, self.dmax, self.counts_forwards = warmup_steps, rmax, dmax, counts_forwards
@@ -885,7 +950,9 @@ def make_norm(cfg: NormConfig, members: int, features: int) -> nn.Module:
         momentum = 0.01 if cfg.momentum is None else cfg.momentum
         eps = 1e-3 if cfg.eps is None else cfg.eps
         counts_forwards = cfg.brn_count == "forwards"
-        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards)
+        return BatchRenorm(
+            members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards
+        )
     if cfg.kind == "ln":
         return MemberLayerNorm(members, features)
     return nn.Identity()
@@ -943,19 +1010,92 @@ class MLP(nn.Module):
         return h[..., n:].transpose(1, 2)
 
 
-def set_mode(net: nn.Module, letter: str) -> None:
+def set_mode(net: nn.Module, letter: str, step: str = "") -> None:
     """The paper's mode letter for one step: T = batch statistics (and update the running ones),
-    E = running statistics, nothing updated."""
+    E = running statistics, nothing updated. `step` names the pass that follows (Actor-I, ...) for PassTrace."""
     training = letter == "T"
     # train() walks every submodule: skip it when nothing changes. Under torch.compile always call it: the
     # flags are then set in the graph, not read, so the graph does not depend on the previous step's modes
     if torch.compiler.is_compiling() or net.training != training:
         net.train(training)
+    if step and not torch.compiler.is_compiling():
+        net.__dict__["step_name"] = step  # a plain attribute: no state, nothing a checkpoint saves
 
 
-def count_warmup(net: nn.Module) -> None:
-    """One step of the warm-up of every BatchRenorm layer of `net` that counts updates, not forwards."""
-    for layer in net.modules():
+class PassTrace:
+    """What the norm layers of `nets` did during the updates run inside `with trace:`: each pass in the order it ran,
+    named by the step that set its network's mode (set_mode's `step`), with the mode of each of its batch-norm layers
+    read from the layer as it runs (a forward pre-hook reads its `training` flag), and which networks' running
+    statistics moved. Without hooks (--compile: the passes run inside a graph) only the running statistics."""
+
+    def __init__(self, nets: dict[str, nn.Module | None], hooks: bool = True):
+        self.nets = {name: net for name, net in nets.items() if isinstance(net, nn.Module)}
+        self.passes: list[list] = []  # [step, network, one letter per layer call, index of its last layer]
+        self.moved: set[str] = set()
+        self.use_hooks, self.hooks = hooks, []
+
+    def __enter__(self) -> "PassTrace":
+        self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
+        batch_norms = nn.modules.batchnorm._BatchNorm
+        for name, net in self.nets.items() if self.use_hooks else ():
+            layers = [m for m in net.modules() if isinstance(m, batch_norms)]
+            self.hooks += [
+                layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)
+            ]
+        return self
+
+    def recorder(self, name: str, net: nn.Module, index: int):
+        def record(layer: nn.Module, inputs) -> None:
+            step, last = net.__dict__.get("step_name", "?"), self.passes[-1] if self.passes else None
+            if last is None or last[:2] != [step, name] or index <= last[3]:  # a new pass starts at its first layer
+                self.passes.append([step, name, "", -1])
+            self.passes[-1][2] += "T" if layer.training else "E"
+            self.passes[-1][3] = index
+
+        return record
+
+    def __exit__(self, *exc) -> None:
+        for hook in self.hooks:
+            hook.remove()
+        self.hooks = []
+        for name, net in self.nets.items():
+            if any(not torch.equal(a, b) for a, b in zip(self.before[name], norm_buffers(net), strict=True)):
+                self.moved.add(name)
+
+    def line(self) -> str:
+        """E.g. "first update: Actor-II T (actor), ..., Critic-I E (qf); running stats moved: actor, qf"."""
+        modes = [(step, m[0] if len(set(m)) == 1 else f"mixed {m}", name) for step, name, m, _ in self.passes]
+        passes = ", ".join(f"{step} {mode} ({name})" for step, mode, name in modes) or "no batch-norm layer ran"
+        if not self.use_hooks:
+            passes = "its passes ran inside torch.compile graphs, whose modes no hook sees"
+        moved = ", ".join(name for name in self.nets if name in self.moved) or "none"
+        return f"first update: {passes}; running stats moved: {moved}"
+
+
+def show_first_update(nets: NamedTuple, update_critic, update_actor, compiled: bool = False):
+    """update_critic and update_actor, the first call of each traced by a PassTrace of the networks `nets`, whose line
+    is printed once both have run: a run shows in its own console the modes its passes ran in."""
+    trace, pending = PassTrace(nets._asdict(), hooks=not compiled), {"critic", "actor"}
+
+    def traced(which: str, update):
+        def call(*args, **kwargs):
+            if which not in pending:
+                return update(*args, **kwargs)
+            with trace:
+                result = update(*args, **kwargs)
+            pending.discard(which)
+            if not pending:
+                print(trace.line(), flush=True)
+            return result
+
+        return call
+
+    return traced("critic", update_critic), traced("actor", update_actor)
+
+
+def count_warmup(*nets: nn.Module) -> None:
+    """One step of the warm-up of every BatchRenorm layer of `nets` that counts updates, not forwards."""
+    for layer in (layer for net in nets for layer in net.modules()):
         if isinstance(layer, BatchRenorm) and not layer.counts_forwards:
             layer.count_step()
 
@@ -982,8 +1122,189 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # ---- end of pasted block ----
 
 
-# ---- pasted block: checkpoints (identical in every script) ----
-# A checkpoint is one torch.save file, <run dir>/checkpoints/step_<N>.pt, holding everything the run's
+# ---- pasted block: Q bias (identical in every script) ----
+# The Q-bias estimates (DESIGN.md section 6): the authors' normalized bias for DDPG and DrQ-v2, REDQ's for a soft
+# critic; each script's evaluate (DDPG, DrQ-v2) or estimate_soft_q_bias runs the episodes and calls one of these.
+def discounted_returns(rewards: list[float], gamma: float) -> np.ndarray:
+    """The discounted Monte-Carlo return of every step of one episode, summed up to the episode's end."""
+    returns, g = np.zeros(len(rewards)), 0.0
+    for t in reversed(range(len(rewards))):
+        g = rewards[t] + gamma * g
+        returns[t] = g
+    return returns
+
+
+def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """The normalized Q bias of the authors' cal_est_bias, (Q(s,a) - G) / (|mean G| + 1e-3), over every state of the
+    evaluation episodes (their rule: no state is left out, returns end with the episode): its mean and std."""
+    bias = (q - returns) / (abs(returns.mean()) + 1e-3)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
+# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
+# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
+# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
+# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
+SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
+
+
+def soft_returns(
+    rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False
+) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to the
+    episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds it
+    at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+    Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias curve),
+    G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more
+    than the soft target y = r + gamma (Q' - alpha log pi') holds."""
+    if same_step:
+        return discounted_returns(
+            list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma
+        )
+    extra = np.zeros(len(rewards))
+    for t in reversed(range(len(rewards) - n)):
+        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
+    return discounted_returns(rewards, gamma) + extra
+
+
+def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
+    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
+    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
+# ---- end of pasted block: Q bias ----
+
+
+# ---- pasted block: run (identical in every script) ----
+# Everything a training run does besides learning: the flags' checks and the console, checkpoints, and the Run. main
+# calls, in this order: Run(args, check_args, inert_flags, package_versions, env_note) before anything is built;
+# run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
+# run.log_episode, run.metrics |= ..., run.count_update, run.log_metrics, run.evaluation_due and run.log_evaluation
+# in it. The block is one unit: what it needs of the script comes in as Run's parameters, and `args` is the
+# script's Args dataclass.
+class ConfigError(ValueError):
+    """A bad command-line value; its message is one sentence for the user."""
+
+
+def changed_flags(args: "Args", names: tuple[str, ...]) -> list[str]:
+    """Those of the fields `names` that are set away from their defaults, as the command line writes them."""
+    defaults = type(args)()
+    return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) != getattr(defaults, name)]
+
+
+def check_range(flag: str, value: float | None, interval: str) -> None:
+    """Refuse a number outside `interval`, written as in mathematics: "[0, 1]", "(0, 1]", "(0, inf)", "[0, inf)".
+    None (a default chosen later) passes; NaN never does."""
+    if value is None:
+        return
+    low, high = (float(v) for v in interval[1:-1].split(","))
+    above = value > low if interval[0] == "(" else value >= low
+    below = value < high if interval[-1] == ")" else value <= high
+    if not (above and below):
+        raise ConfigError(f"{flag} must be in {interval}, got {value}.")
+
+
+def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
+    """Seed python, numpy and torch, choose the device and set determinism. cuBLAS is deterministic only when
+    CUBLAS_WORKSPACE_CONFIG is set before its first call, so it is set before determinism is switched on; on CUDA
+    an op without a deterministic kernel warns instead of raising (warn_only)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    device = torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
+    # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
+    # makes, at the cost of a pass over each allocation
+    torch.utils.deterministic.fill_uninitialized_memory = False
+    torch.backends.cudnn.deterministic = deterministic
+    torch.backends.cudnn.benchmark = False
+    return device
+
+
+def show_warnings_once() -> None:
+    """Each distinct warning once per run, and none of gymnasium's "The environment Humanoid-v4 is out of date": the
+    paper ran the MuJoCo v4 tasks, on purpose, and the startup line says so (Run's `about`). Python's "once" filter
+    forgets what it showed whenever the filter list changes (lazy imports inside torch add filters), so the messages
+    already shown are remembered here."""
+    show = getattr(warnings.showwarning, "__wrapped__", warnings.showwarning)  # no stacking over repeated main()s
+    shown = set()
+
+    def once(message, category, filename, lineno, file=None, line=None):
+        if (str(message), category) not in shown:
+            shown.add((str(message), category))
+            show(message, category, filename, lineno, file, line)
+
+    once.__wrapped__ = show
+    warnings.showwarning = once
+    warnings.filterwarnings("once")
+    warnings.filterwarnings("ignore", r".*The environment \S+-v4 is out of date", DeprecationWarning)
+
+
+class Progress:
+    """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
+    the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
+    ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
+
+    def __init__(
+        self,
+        total: int,
+        start: int = 0,
+        unit: str = "step",
+        every_s: float = 60.0,
+        stream=None,
+        window_s: float = 120.0,
+    ):
+        self.stream = stream or sys.stdout
+        self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
+        self.every_s = 0.5 if self.tty else every_s
+        self.marks = [(time.time(), start)]  # (time, step) of the lines shown, back to one at least window_s old
+        self.shown = self.marks[0][0]
+        self.last_return: float | None = None
+        self.warmup_until: int | None = None  # while set, the ETA waits for the updates, which start at this step
+
+    def restart(self, step: int) -> None:
+        """Measure the rate from `step` on."""
+        self.marks = [(time.time(), step)]
+
+    def step(self, step: int) -> None:
+        """Call once per step: it only reads the clock, unless a line is due."""
+        now = time.time()
+        if now - self.shown >= self.every_s:
+            self.shown = now
+            self.write(self.line(step, now), end="\r" if self.tty else "\n")
+
+    def line(self, step: int, now: float) -> str:
+        while len(self.marks) > 1 and now - self.marks[1][0] >= self.window_s:
+            self.marks.pop(0)
+        mark_time, mark_step = self.marks[0]
+        self.marks.append((now, step))
+        sps = (step - mark_step) / max(now - mark_time, 1e-9)
+        eta = (self.total - step) / sps if sps > 0 else math.inf
+        ret = "-" if self.last_return is None else f"{self.last_return:.1f}"
+        if self.warmup_until is not None:
+            eta_text = f"after the warm-up (updates start at {self.unit} {self.warmup_until})"
+        elif not math.isfinite(eta):
+            eta_text = "?"
+        else:
+            eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
+        return (
+            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  "
+            f"{sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
+        )
+
+    def write(self, text: str, end: str = "\n") -> None:
+        """A line of its own (an evaluation, a message), clearing the live line first."""
+        pad = "\r\033[K" if self.tty else ""
+        print(pad + text, end=end, file=self.stream, flush=True)
+
+
+# Checkpoints. A checkpoint is one torch.save file, <run dir>/checkpoints/step_<N>.pt, holding everything the run's
 # future depends on: the state dicts of networks, optimizers and replay buffer, plain tensors (log-alpha),
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
@@ -1020,7 +1341,10 @@ def read_checkpoint(path: str) -> dict:
     if os.path.isdir(path):
         found = checkpoint_files(os.path.join(path, "checkpoints"))
         if not found:
-            raise ConfigError(f"--resume {path}: the run directory holds no checkpoints/step_*.pt (was it run with --checkpoint-freq 0?).")
+            raise ConfigError(
+                f"--resume {path}: the run directory holds no "
+                "checkpoints/step_*.pt (was it run with --checkpoint-freq 0?)."
+            )
         path = found[-1]
     if not os.path.isfile(path):
         raise ConfigError(f"--resume {path}: no such checkpoint file or run directory.")
@@ -1035,7 +1359,8 @@ def read_checkpoint(path: str) -> dict:
     if ckpt["format"] != CHECKPOINT_FORMAT:
         relation = "newer" if ckpt["format"] > CHECKPOINT_FORMAT else "older"
         raise ConfigError(
-            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume it with the script version that wrote it."
+            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume "
+            "it with the script version that wrote it."
         )
     if ckpt["script"] != os.path.basename(__file__):
         raise ConfigError(f"checkpoint {path} was written by {ckpt['script']}, not {os.path.basename(__file__)}.")
@@ -1043,7 +1368,7 @@ def read_checkpoint(path: str) -> dict:
     return ckpt
 
 
-def resume_args(args: Args) -> tuple[Args, dict | None]:
+def resume_args(args: "Args") -> "tuple[Args, dict | None]":
     """With --resume: the checkpoint and its run's config, updated with the flags given here that differ from
     their defaults; refused if one of them would change the run (anything outside RESUMABLE_FLAGS)."""
     if args.resume is None:
@@ -1054,7 +1379,8 @@ def resume_args(args: Args) -> tuple[Args, dict | None]:
     refused = sorted(f"--{k.replace('_', '-')}" for k in changed if k not in RESUMABLE_FLAGS)
     if refused:
         raise ConfigError(
-            f"cannot resume {ckpt['path']} with {', '.join(refused)} changed: that would change the run (on resume only "
+            f"cannot resume {ckpt['path']} with {', '.join(refused)} "
+            "changed: that would change the run (on resume only "
             f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_FLAGS)} may differ)."
         )
     merged = {k: saved.get(k, v) for k, v in given.items()} | changed | {"resume": ckpt["path"]}
@@ -1081,7 +1407,8 @@ def rng_state(generators: dict) -> dict:
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
         "generators": {
-            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state for name, g in generators.items()
+            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state
+            for name, g in generators.items()
         },
     }
 
@@ -1107,7 +1434,7 @@ def filled_part(t: torch.Tensor | np.ndarray, n: int) -> torch.Tensor:
     return t[:n].cpu() if t.is_cuda else torch.from_numpy(t.numpy()[:n])
 
 
-def save_checkpoint(run_dir: str, step: int, args: Args, saved: dict, generators: dict, loop: dict) -> str:
+def save_checkpoint(run_dir: str, step: int, args: "Args", saved: dict, generators: dict, loop: dict) -> str:
     """Write <run dir>/checkpoints/step_<step>.pt atomically: a temporary file in the same directory,
     fsync, rename. Only then is the oldest of three removed, so a kill at any point loses nothing.
 
@@ -1184,179 +1511,21 @@ class StopSignals:
             signal.signal(s, handler)
 
 
-# ---- end of pasted block: checkpoints ----
-
-
-# ---- pasted block: run setup and console (identical in every script) ----
-def changed_flags(args: Args, names: tuple[str, ...]) -> list[str]:
-    """Those of the fields `names` that are set away from their defaults, as the command line writes them."""
-    defaults = type(args)()
-    return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) != getattr(defaults, name)]
-
-
-def check_range(flag: str, value: float | None, interval: str) -> None:
-    """Refuse a number outside `interval`, written as in mathematics: "[0, 1]", "(0, 1]", "(0, inf)", "[0, inf)".
-    None (a default chosen later) passes; NaN never does."""
-    if value is None:
-        return
-    low, high = (float(v) for v in interval[1:-1].split(","))
-    above = value > low if interval[0] == "(" else value >= low
-    below = value < high if interval[-1] == ")" else value <= high
-    if not (above and below):
-        raise ConfigError(f"{flag} must be in {interval}, got {value}.")
-
-
-def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
-    """Seed python, numpy and torch, choose the device and set determinism. cuBLAS is deterministic only when
-    CUBLAS_WORKSPACE_CONFIG is set before its first call, so it is set before determinism is switched on; on CUDA
-    an op without a deterministic kernel warns instead of raising (warn_only)."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    device = torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
-    if deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
-    # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
-    # makes, at the cost of a pass over each allocation
-    torch.utils.deterministic.fill_uninitialized_memory = False
-    torch.backends.cudnn.deterministic = deterministic
-    torch.backends.cudnn.benchmark = False
-    return device
-
-
-def show_warnings_once() -> None:
-    """Each distinct warning once per run (gymnasium's v4 deprecation warning comes from every gym.make). Python's
-    "once" filter forgets what it showed whenever the filter list changes (lazy imports inside torch add filters),
-    so the messages already shown are remembered here."""
-    show = getattr(warnings.showwarning, "__wrapped__", warnings.showwarning)  # no stacking over repeated main()s
-    shown = set()
-
-    def once(message, category, filename, lineno, file=None, line=None):
-        if (str(message), category) not in shown:
-            shown.add((str(message), category))
-            show(message, category, filename, lineno, file, line)
-
-    once.__wrapped__ = show
-    warnings.showwarning = once
-    warnings.filterwarnings("once")
-
-
-def discounted_returns(rewards: list[float], gamma: float) -> np.ndarray:
-    """The discounted Monte-Carlo return of every step of one episode, summed up to the episode's end."""
-    returns, g = np.zeros(len(rewards)), 0.0
-    for t in reversed(range(len(rewards))):
-        g = rewards[t] + gamma * g
-        returns[t] = g
-    return returns
-
-
-def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
-    """The normalized Q bias of the authors' cal_est_bias, (Q(s,a) - G) / (|mean G| + 1e-3), over every state of the
-    evaluation episodes (their rule: no state is left out, returns end with the episode): its mean and std."""
-    bias = (q - returns) / (abs(returns.mean()) + 1e-3)
-    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
-
-
-# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
-# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
-# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
-# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
-SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
-
-
-def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
-    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
-    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
-    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
-    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
-    Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
-    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
-    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
-    if same_step:
-        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
-    extra = np.zeros(len(rewards))
-    for t in reversed(range(len(rewards) - n)):
-        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
-    return discounted_returns(rewards, gamma) + extra
-
-
-def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
-    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
-    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
-    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
-    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
-
-
-class Progress:
-    """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
-    the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
-    ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
-
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
-        self.stream = stream or sys.stdout
-        self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
-        self.every_s = 0.5 if self.tty else every_s
-        self.marks = [(time.time(), start)]  # (time, step) of the lines shown, back to one at least window_s old
-        self.shown = self.marks[0][0]
-        self.last_return: float | None = None
-        self.warmup_until: int | None = None  # while set, the ETA waits for the updates, which start at this step
-
-    def restart(self, step: int) -> None:
-        """Measure the rate from `step` on."""
-        self.marks = [(time.time(), step)]
-
-    def step(self, step: int) -> None:
-        """Call once per step: it only reads the clock, unless a line is due."""
-        now = time.time()
-        if now - self.shown >= self.every_s:
-            self.shown = now
-            self.write(self.line(step, now), end="\r" if self.tty else "\n")
-
-    def line(self, step: int, now: float) -> str:
-        while len(self.marks) > 1 and now - self.marks[1][0] >= self.window_s:
-            self.marks.pop(0)
-        mark_time, mark_step = self.marks[0]
-        self.marks.append((now, step))
-        sps = (step - mark_step) / max(now - mark_time, 1e-9)
-        eta = (self.total - step) / sps if sps > 0 else math.inf
-        ret = "-" if self.last_return is None else f"{self.last_return:.1f}"
-        if self.warmup_until is not None:
-            eta_text = f"after the warm-up (updates start at {self.unit} {self.warmup_until})"
-        elif not math.isfinite(eta):
-            eta_text = "?"
-        else:
-            eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
-        return (
-            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  {sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
-        )
-
-    def write(self, text: str, end: str = "\n") -> None:
-        """A line of its own (an evaluation, a message), clearing the live line first."""
-        pad = "\r\033[K" if self.tty else ""
-        print(pad + text, end=end, file=self.stream, flush=True)
-
-
-# ---- end of pasted block: run setup and console ----
-
-
-# ---- pasted block: run (identical in every script) ----
-# Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
-# built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
-# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it. It calls the script's own
-# check_args, inert_flags and package_versions.
 class Run:
     """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
     console, stop signals, divergence, and when to evaluate and to write checkpoints."""
 
-    def __init__(self, args: Args):
+    def __init__(self, args: "Args", check, inert, versions, about=None):
         """Take a resumed run's flags (--resume), check them, then make the run directory, config.json and the
-        TensorBoard writer and seed the RNGs: all before any environment or network exists."""
+        TensorBoard writer and seed the RNGs: all before any environment or network exists. From the script:
+        check(args) refuses bad flags (ConfigError), inert(args) names the flags given that do nothing with these
+        networks, versions() the package versions config.json records, about(args) (optional) a word on the
+        environment for the startup line."""
         show_warnings_once()
         self.args, self.ckpt = resume_args(args)
         args, self.resumed = self.args, self.ckpt is not None
-        check_args(args)
+        check(args)
+        self.inert, self.about = inert, about
         name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.dir = checkpoint_run_dir(self.ckpt) if self.ckpt else os.path.join("runs", name)
         if args.track:
@@ -1375,16 +1544,25 @@ class Run:
             )
         os.makedirs(self.dir, exist_ok=True)
         with open(os.path.join(self.dir, "config.json"), "w") as f:
-            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": versions()}, f, indent=2)
         # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
         self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
         if not self.ckpt:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+            self.writer.add_text(
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            )
         self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
         self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
-        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-        self.metrics: dict = {}  # the latest value of each logged loss, which checkpoints save
-        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.summary = {
+            "status": "running",
+            "steps": 0,
+            "updates": 0,
+            "final_eval_return": None,
+            "best_eval_return": None,
+        }
+        self.metrics: dict = {}  # the latest value of each loss and diagnostic: main updates it, checkpoints save it
+        # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.counters: dict[str, int] = {}
         self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
 
     def resume(self, saved: dict, generators: dict) -> None:
@@ -1408,9 +1586,12 @@ class Run:
         self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
         self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
         begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
-        inert = inert_flags(self.args)  # given, but idle with these networks (a sweep gives every cell the same flags)
+        inert = self.inert(self.args)  # given, but idle with these networks (a sweep gives every cell the same flags)
         idle = f"; these flags do nothing here: {', '.join(inert)}" if inert else ""
-        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}{idle}")
+        note = self.about(self.args) if self.about else ""
+        about = f"; {note}" if note else ""
+        logdir = os.path.dirname(self.dir)
+        self.progress.write(f"{begun} on {self.device}{about}; follow it with: tensorboard --logdir {logdir}{idle}")
         self.stop = StopSignals()
         return self
 
@@ -1430,7 +1611,9 @@ class Run:
                 self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
                 self.progress.restart(step * every)
                 self.progress.warmup_until = None
-                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+                self.progress.write(
+                    f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here"
+                )
             self.summary["steps"], self.in_step = (step + 1) * every, True
             yield step
             self.in_step = False
@@ -1455,10 +1638,16 @@ class Run:
         self.writer.add_scalar("charts/episodic_length", length, step)
         self.progress.last_return = float(episodic_return)
 
-    def log_metrics(self, step: int, metrics: dict) -> None:
-        """Write the losses and diagnostics (device tensors: this is the loop's only host sync) and charts/SPS at
-        `step`. A value that is not finite ends the run as diverged after this step."""
-        values = {k: float(v) for k, v in metrics.items()}
+    def count_update(self) -> int:
+        """One more update (summary.json's count, and update SPS); the count so far."""
+        self.summary["updates"] += 1
+        return self.summary["updates"]
+
+    def log_metrics(self, step: int, extra: dict | None = None) -> None:
+        """Write the latest losses and diagnostics, self.metrics (which main updates and checkpoints save), and `extra`
+        (device tensors: this is the loop's only host sync) and charts/SPS at `step`. A value that is not finite ends
+        the run as diverged after this step."""
+        values = {k: float(v) for k, v in (self.metrics | (extra or {})).items()}
         for k, v in values.items():
             self.writer.add_scalar(k, v, step)
         self.writer.add_scalar("charts/SPS", int(self.summary["steps"] / (time.time() - self.start_time)), step)
@@ -1504,7 +1693,12 @@ class Run:
     def checkpoint(self) -> str:
         saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
         clock = clock_state(self.start_time, self.update_start, self.eval_time)
-        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        loop = {
+            "summary": self.summary,
+            "metrics": self.metrics,
+            "clock": clock,
+            "eval_due": self.eval_pending,
+        } | self.counters
         return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
 
     def __exit__(self, kind, error, traceback) -> bool:

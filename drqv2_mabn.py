@@ -74,9 +74,11 @@ class Args:
     """save the networks' state dicts to `<run dir>/model.pt` at the end"""
 
     env_id: str = "hopper_hop"
-    """a DeepMind Control Suite task as domain_task (hopper_hop, quadruped_run, cartpole_swingup_sparse, ...) or reach_duplo"""
+    """a DeepMind Control Suite task as domain_task (hopper_hop, quadruped_run, cartpole_swingup_sparse, ...) or
+    reach_duplo"""
     total_timesteps: int = 3_100_000
-    """FRAMES of the whole run, as DrQ-v2 counts them (one agent step is --action-repeat frames); 3.1M is DrQ-v2's medium tasks"""
+    """FRAMES of the whole run, as DrQ-v2 counts them (one agent step is --action-repeat frames); 3.1M is DrQ-v2's
+    medium tasks"""
     buffer_size: int = 1_000_000
     """replay buffer capacity in frames: one per transition, plus one per episode for its first observation"""
     gamma: float = 0.99
@@ -122,7 +124,8 @@ class Args:
     critic_norm: NormKind = "bn"
     """norm layers of the Q heads; none is the paper's Origin"""
     encoder_norm: Literal["none", "bn"] = "none"
-    """BatchNorm2d after each conv of the encoder (not in DrQ-v2 or the paper); the encoder is always in T mode during updates"""
+    """BatchNorm2d after each conv of the encoder (not in DrQ-v2 or the paper); the encoder is always in T mode during
+    updates"""
     norm_position: Literal["after-linear", "before-linear"] = "after-linear"
     """Linear -> Norm -> ReLU (the paper's), or Norm -> Linear -> ReLU with the head's input normalized too"""
     bn_momentum: float | None = None
@@ -314,8 +317,8 @@ class Critic(nn.Module):
         return self.heads(x)[..., 0]
 
     def critic_i_q(self, x: torch.Tensor, letter: str) -> torch.Tensor:
-        """min_k Q_k from the heads' input x as Critic-I computes it, moving no running statistic: in E with the
-        running statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
+        """min_k Q_k from the heads' input x as Critic-I computes it, moving no running statistic: in E with the running
+        statistics, in T with the batch statistics of the last Critic-I batch (the Q the actor was trained on)."""
         if letter == "T":
             return self.heads.with_batch_stats(x, self.critic_i_batch)[..., 0].min(0).values
         set_mode(self, "E")
@@ -330,6 +333,156 @@ def noisy_action(mu: torch.Tensor, std: float, clip: float | None) -> torch.Tens
         noise = noise.clamp(-clip, clip)
     x = mu + noise
     return x - x.detach() + x.detach().clamp(-1.0 + 1e-6, 1.0 - 1e-6)
+
+
+def norm_config(args: Args, kind: NormKind) -> "NormConfig":
+    return NormConfig(
+        kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax
+    )
+
+
+class Nets(NamedTuple):
+    encoder: Encoder  # always T in updates, E when acting and evaluating
+    actor: Actor
+    critic: Critic  # the twin Q heads over one trunk
+    critic_target: Critic  # Critic-III's
+
+
+def make_nets(obs_shape: tuple[int, int, int], act_dim: int, args: Args, device: torch.device) -> Nets:
+    encoder = Encoder(obs_shape, args.encoder_norm).to(device)
+    actor = Actor(
+        encoder.repr_dim, act_dim, args.feature_dim, args.actor_hidden, norm_config(args, args.actor_norm)
+    ).to(device)
+    critic = Critic(
+        encoder.repr_dim, act_dim, args.feature_dim, args.critic_hidden, norm_config(args, args.critic_norm)
+    ).to(device)
+    critic_target = copy.deepcopy(critic)
+    critic_target.requires_grad_(False)
+    return Nets(encoder, actor, critic, critic_target)
+
+
+class Batch(NamedTuple):
+    """Transitions as FrameReplayBuffer (below main) gathers them."""
+
+    obs: torch.Tensor  # uint8 [B, 3 * frame_stack, H, W]
+    actions: torch.Tensor
+    rewards: torch.Tensor  # n-step discounted reward sum
+    discounts: torch.Tensor  # product of gamma * env discount over the window: the bootstrap weight
+    next_obs: torch.Tensor
+
+
+def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
+    if args.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=lr)
+    return torch.optim.Adam(params, lr=lr)
+
+
+class Optimizers(NamedTuple):
+    encoder: torch.optim.Optimizer  # stepped with the critic: the critic loss trains the encoder
+    actor: torch.optim.Optimizer
+    critic: torch.optim.Optimizer
+
+
+def encode(encoder: Encoder, data: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random shifts, then the encoder in T mode (as DrQ-v2 trains it): s_t with gradient (the critic
+    loss trains the encoder), s_{t+1} without."""
+    set_mode(encoder, "T", "encoder")
+    h = encoder(random_shift(data.obs))
+    with torch.no_grad():
+        next_h = encoder(random_shift(data.next_obs))
+    return h, next_h
+
+
+def critic_loss(
+    h: torch.Tensor, next_h: torch.Tensor, data: Batch, nets: Nets, std: float, args: Args
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The critic update's passes (Actor-II, Critic-III, Critic-II) on the encoder's features, and its loss."""
+    with torch.no_grad():
+        # Actor-II: target-policy smoothing, a_{t+1} = mu(s_{t+1}) + clipped noise
+        set_mode(nets.actor, args.actor_modes[1], "Actor-II")
+        next_actions = noisy_action(nets.actor(next_h), std, args.stddev_clip)
+        # Critic-III: y = sum_k gamma^k r_{t+k} + gamma^n min_k Q_target_k(s_{t+n}, a_{t+n})
+        set_mode(nets.critic_target, args.critic_modes[2], "Critic-III")
+        next_q = nets.critic_target(next_h, next_actions).min(0).values
+        target = data.rewards + data.discounts * next_q
+    # Critic-II: both critics regress on the buffer's (s_t, a_t); the encoder learns from this loss
+    set_mode(nets.critic, args.critic_modes[1], "Critic-II")
+    q = nets.critic(h, data.actions)
+    loss = (q - target).square().mean(1).sum()
+    return loss, {"losses/qf_loss": loss.detach(), "losses/qf_values": q.detach().mean()}
+
+
+def actor_loss(
+    h: torch.Tensor, data: Batch, buffer_x: Batch | None, nets: Nets, std: float, args: Args
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The actor update's passes (Actor-I, Critic-I) on s_t's features (detached), and its loss."""
+    # Actor-I: a'_t = mu(s_t) + clipped noise
+    set_mode(nets.actor, args.actor_modes[0], "Actor-I")
+    pi = noisy_action(nets.actor(h), std, args.stddev_clip)
+    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
+    # batch statistics, their features taken with the encoder in E so that no encoder statistic moves.
+    # Critic parameters get no gradient from the actor's loss (update_actor turns their requires_grad off).
+    obs, actions = h, pi
+    if buffer_x is not None:
+        set_mode(nets.encoder, "E", "buffer_x encoder")
+        with torch.no_grad():
+            buffer_x_h = nets.encoder(random_shift(buffer_x.obs))
+        obs, actions = torch.cat([h, buffer_x_h]), torch.cat([pi, buffer_x.actions])
+    set_mode(nets.critic, args.critic_modes[0], "Critic-I")
+    x = nets.critic.head_input(obs, actions)
+    q_pi = nets.critic.heads_q(x)[:, : len(pi)].min(0).values
+    nets.critic.critic_i_batch = x.detach()
+    loss = -q_pi.mean()
+    return loss, {
+        "losses/actor_loss": loss.detach(),
+        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
+        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
+        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
+    }
+
+
+def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = "inductor"):
+    """The two update steps main calls: update_critic(data, std) -> (h, metrics) encodes the batch and steps critic
+    and encoder; update_actor(h, data, buffer_x, std) -> metrics steps the actor on h, s_t's features detached (DrQ-v2
+    trains the encoder through the critic only). The one place where --compile acts: the encoder's pass and each
+    step's passes and loss are then a torch.compile graph each, and the backward (which reaches the encoder through h)
+    and the optimizer steps run eagerly around them. backend: torch.compile's (the tests compile with a lighter one)."""
+    encoder_pass, critic_passes, actor_passes = encode, critic_loss, actor_loss
+    if args.compile:
+        encoder_pass, critic_passes, actor_passes = (
+            compile_graph(f, backend) for f in (encode, critic_loss, actor_loss)
+        )
+
+    def update_critic(data: Batch, std: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        h, next_h = encoder_pass(nets.encoder, data)
+        loss, metrics = critic_passes(h, next_h, data, nets, std, args)
+        optimizers.critic.zero_grad(set_to_none=True)
+        optimizers.encoder.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizers.critic.step()
+        optimizers.encoder.step()
+        return h.detach(), metrics
+
+    def update_actor(h: torch.Tensor, data: Batch, buffer_x: Batch | None, std: float) -> dict[str, torch.Tensor]:
+        # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
+        nets.critic.requires_grad_(False)
+        loss, metrics = actor_passes(h, data, buffer_x, nets, std, args)
+        nets.critic.requires_grad_(True)
+        optimizers.actor.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizers.actor.step()
+        return metrics
+
+    return show_first_update(nets, update_critic, update_actor, compiled=args.compile)
+
+
+def compile_graph(fn, backend: str = "inductor"):
+    """`fn` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with BatchRenorm's
+    host-side count of training forwards read as an integer input rather than a constant to recompile on."""
+    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
+    options = {"fallback_random": True} if backend == "inductor" else None
+    compiled = torch.compile(fn, fullgraph=True, backend=backend, options=options)
+    return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)(compiled)
 
 
 def schedule(spec: str, step: int) -> float:
@@ -363,154 +516,18 @@ def schedule(spec: str, step: int) -> float:
     raise ValueError(spec)
 
 
-def norm_config(args: Args, kind: NormKind) -> "NormConfig":
-    return NormConfig(kind, args.norm_position, args.bn_momentum, args.bn_eps, args.brn_warmup_steps, args.brn_rmax, args.brn_dmax)
-
-
-class Nets(NamedTuple):
-    encoder: Encoder  # always T in updates, E when acting and evaluating
-    actor: Actor
-    critic: Critic  # the twin Q heads over one trunk
-    critic_target: Critic  # Critic-III's
-
-
-def make_nets(obs_shape: tuple[int, int, int], act_dim: int, args: Args, device: torch.device) -> Nets:
-    encoder = Encoder(obs_shape, args.encoder_norm).to(device)
-    actor = Actor(encoder.repr_dim, act_dim, args.feature_dim, args.actor_hidden, norm_config(args, args.actor_norm)).to(device)
-    critic = Critic(encoder.repr_dim, act_dim, args.feature_dim, args.critic_hidden, norm_config(args, args.critic_norm)).to(device)
-    critic_target = copy.deepcopy(critic)
-    critic_target.requires_grad_(False)
-    return Nets(encoder, actor, critic, critic_target)
-
-
-class Batch(NamedTuple):
-    """Transitions as FrameReplayBuffer (below main) gathers them."""
-
-    obs: torch.Tensor  # uint8 [B, 3 * frame_stack, H, W]
-    actions: torch.Tensor
-    rewards: torch.Tensor  # n-step discounted reward sum
-    discounts: torch.Tensor  # product of gamma * env discount over the window: the bootstrap weight
-    next_obs: torch.Tensor
-
-
-def make_optimizer(params, args: Args, lr: float) -> torch.optim.Optimizer:
-    if args.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=lr)
-    return torch.optim.Adam(params, lr=lr)
-
-
-class Optimizers(NamedTuple):
-    encoder: torch.optim.Optimizer  # stepped with the critic: the critic loss trains the encoder
-    actor: torch.optim.Optimizer
-    critic: torch.optim.Optimizer
-
-
-def encode(encoder: Encoder, data: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random shifts, then the encoder in T mode (as DrQ-v2 trains it): s_t with gradient (the critic
-    loss trains the encoder), s_{t+1} without."""
-    set_mode(encoder, "T")
-    h = encoder(random_shift(data.obs))
-    with torch.no_grad():
-        next_h = encoder(random_shift(data.next_obs))
-    return h, next_h
-
-
-def critic_loss(
-    h: torch.Tensor, next_h: torch.Tensor, data: Batch, nets: Nets, std: float, args: Args
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The critic update's passes (Actor-II, Critic-III, Critic-II) on the encoder's features, and its loss."""
-    with torch.no_grad():
-        # Actor-II: target-policy smoothing, a_{t+1} = mu(s_{t+1}) + clipped noise
-        set_mode(nets.actor, args.actor_modes[1])
-        next_actions = noisy_action(nets.actor(next_h), std, args.stddev_clip)
-        # Critic-III: y = sum_k gamma^k r_{t+k} + gamma^n min_k Q_target_k(s_{t+n}, a_{t+n})
-        set_mode(nets.critic_target, args.critic_modes[2])
-        next_q = nets.critic_target(next_h, next_actions).min(0).values
-        target = data.rewards + data.discounts * next_q
-    # Critic-II: both critics regress on the buffer's (s_t, a_t); the encoder learns from this loss
-    set_mode(nets.critic, args.critic_modes[1])
-    q = nets.critic(h, data.actions)
-    loss = (q - target).square().mean(1).sum()
-    return loss, {"losses/qf_loss": loss.detach(), "losses/qf_values": q.detach().mean()}
-
-
-def actor_loss(
-    h: torch.Tensor, data: Batch, buffer_x: Batch | None, nets: Nets, std: float, args: Args
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The actor update's passes (Actor-I, Critic-I) on s_t's features (detached), and its loss."""
-    # Actor-I: a'_t = mu(s_t) + clipped noise
-    set_mode(nets.actor, args.actor_modes[0])
-    pi = noisy_action(nets.actor(h), std, args.stddev_clip)
-    # Critic-I: min_k Q_k(s_t, a'_t); with buffer_x the batch also holds buffer pairs that only shape the
-    # batch statistics, their features taken with the encoder in E so that no encoder statistic moves.
-    # Critic parameters get no gradient from the actor's loss (update_actor turns their requires_grad off).
-    obs, actions = h, pi
-    if buffer_x is not None:
-        set_mode(nets.encoder, "E")
-        with torch.no_grad():
-            buffer_x_h = nets.encoder(random_shift(buffer_x.obs))
-        obs, actions = torch.cat([h, buffer_x_h]), torch.cat([pi, buffer_x.actions])
-    set_mode(nets.critic, args.critic_modes[0])
-    x = nets.critic.head_input(obs, actions)
-    q_pi = nets.critic.heads_q(x)[:, : len(pi)].min(0).values
-    nets.critic.critic_i_batch = x.detach()
-    loss = -q_pi.mean()
-    return loss, {
-        "losses/actor_loss": loss.detach(),
-        # the paper's a_c: every action Critic-I's batch statistics are computed from (mixed-in rows included)
-        "diagnostics/a_mean_diff": torch.linalg.vector_norm(actions.detach().mean(0) - data.actions.mean(0)),
-        "diagnostics/a_var_diff": torch.linalg.vector_norm(actions.detach().var(0) - data.actions.var(0)),
-    }
-
-
-def update_steps(nets: Nets, optimizers: Optimizers, args: Args, backend: str = "inductor"):
-    """The two update steps main calls: update_critic(data, std) -> (h, metrics) encodes the batch and steps critic
-    and encoder; update_actor(h, data, buffer_x, std) -> metrics steps the actor on h, s_t's features detached (DrQ-v2
-    trains the encoder through the critic only). The one place where --compile acts: the encoder's pass and each
-    step's passes and loss are then a torch.compile graph each, and the backward (which reaches the encoder through h)
-    and the optimizer steps run eagerly around them. backend: torch.compile's (the tests compile with a lighter one)."""
-    encoder_pass, critic_passes, actor_passes = encode, critic_loss, actor_loss
-    if args.compile:
-        encoder_pass, critic_passes, actor_passes = (compile_graph(f, backend) for f in (encode, critic_loss, actor_loss))
-
-    def update_critic(data: Batch, std: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        h, next_h = encoder_pass(nets.encoder, data)
-        loss, metrics = critic_passes(h, next_h, data, nets, std, args)
-        optimizers.critic.zero_grad(set_to_none=True)
-        optimizers.encoder.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizers.critic.step()
-        optimizers.encoder.step()
-        return h.detach(), metrics
-
-    def update_actor(h: torch.Tensor, data: Batch, buffer_x: Batch | None, std: float) -> dict[str, torch.Tensor]:
-        nets.critic.requires_grad_(False)  # Critic-I's weights get no gradient (set outside the graph: dynamo cannot trace it)
-        loss, metrics = actor_passes(h, data, buffer_x, nets, std, args)
-        nets.critic.requires_grad_(True)
-        optimizers.actor.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizers.actor.step()
-        return metrics
-
-    return update_critic, update_actor
-
-
-def compile_graph(fn, backend: str = "inductor"):
-    """`fn` under torch.compile as --compile runs it: one graph, or an error (fullgraph), with BatchRenorm's
-    host-side count of training forwards read as an integer input rather than a constant to recompile on."""
-    # inductor draws random numbers as eager does (fallback_random), so that a compiled run reproduces the eager one
-    options = {"fallback_random": True} if backend == "inductor" else None
-    compiled = torch.compile(fn, fullgraph=True, backend=backend, options=options)
-    return torch._dynamo.config.patch(allow_unspec_int_on_nn_module=True)(compiled)
-
-
 def obs_tensor(obs: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.from_numpy(obs).to(device)[None]
 
 
 @torch.no_grad()
 def evaluate(
-    nets: Nets, env: PixelEnv, args: Args, device: torch.device, stop: "StopSignals | None" = None, video_path: str | None = None
+    nets: Nets,
+    env: PixelEnv,
+    args: Args,
+    device: torch.device,
+    stop: "StopSignals | None" = None,
+    video_path: str | None = None,
 ) -> dict[str, float]:
     """Deterministic episodes (the mean action), every network in E mode; then the normalized Q bias over every
     state of the episodes, with Q as Critic-I computes it. A stop signal ends the evaluation at the next episode's end.
@@ -548,12 +565,11 @@ def evaluate(
 
 def main(args: Args) -> dict:
     """Train; return the run's summary (also written to `<run dir>/summary.json`)."""
-    run = Run(args)  # --resume, check_args, the run directory and TensorBoard, seeding (the pasted run block, below)
+    run = Run(args, check_args, inert_flags, package_versions)  # the run block: --resume, checks, seeding
     args, device = run.args, run.device  # under --resume the resumed run's flags
 
     env = PixelEnv(args.env_id, args.seed, args.frame_stack, args.action_repeat)
-    # the evaluation env is seeded seed + 10_000, apart from training's, where DrQ-v2's train.py and the authors' seed
-    # it with cfg.seed, as the training env. Kept: another seed would change every archived evaluation
+    # the evaluation env is seeded seed + 10_000, apart from training's (README, "Kept as the archived runs had it")
     eval_env = PixelEnv(args.env_id, args.seed + 10_000, args.frame_stack, args.action_repeat)
     if run.video_dir:
         os.makedirs(run.video_dir, exist_ok=True)
@@ -566,16 +582,18 @@ def main(args: Args) -> dict:
     )
     frame_shape = (3, *env.obs_shape[1:])
     storage = buffer_device(args.buffer_size * math.prod(frame_shape), device)  # frames on the GPU when they fit there
-    rb = FrameReplayBuffer(args.buffer_size, frame_shape, env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed, storage)
+    rb = FrameReplayBuffer(
+        args.buffer_size, frame_shape, env.act_dim, args.frame_stack, args.n_step, args.gamma, args.seed, storage
+    )
     update_critic, update_actor = update_steps(nets, optimizers, args)  # eager or --compile
 
-    saved = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers._asdict().items()}  # what a checkpoint holds
+    # what a checkpoint holds
+    saved = nets._asdict() | {f"{name}_optimizer": optimizer for name, optimizer in optimizers._asdict().items()}
     saved |= {"buffer": rb}
     run.counters["next_log"] = 0  # the first frame whose update logs its losses (a resumed run reads the saved one)
     run.resume(saved, env_generators(env, eval_env, rb))  # under --resume: all of it as the checkpoint saved it
     obs = env.reset()  # a resumed env's RNG goes on as saved; its episode restarts
     rb.add_first(env.frame)
-    metrics = run.metrics  # the latest value of each loss; checkpoints save this dict, so it is updated in place (|=)
     episode_return, episode_frames = 0.0, 0
     agent_steps, seed_steps = args.total_timesteps // args.action_repeat, args.learning_starts // args.action_repeat
 
@@ -613,14 +631,17 @@ def main(args: Args) -> dict:
             # training: every --update-every-steps agent steps once the seed frames are collected
             if step >= seed_steps and step % args.update_every_steps == 0:
                 data = rb.sample(args.batch_size, device)
-                buffer_x = rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
-                h, critic_metrics = update_critic(data, std)  # h: s_t's features (detached), which the actor step reuses
-                metrics |= critic_metrics | update_actor(h, data, buffer_x, std)
+                buffer_x = (
+                    rb.sample(args.batch_size // args.critic_i_mix_ratio, device) if args.critic_i_mix_ratio else None
+                )
+                # h: s_t's features (detached), which the actor step reuses
+                h, critic_metrics = update_critic(data, std)
+                run.metrics |= critic_metrics | update_actor(h, data, buffer_x, std)
                 update_target(nets.critic, nets.critic_target, args.tau, args.target_norm_stats)
-                run.summary["updates"] += 1
+                run.count_update()
                 if frames >= run.counters["next_log"] or step + args.update_every_steps >= agent_steps:
                     run.counters["next_log"] = frames + args.log_freq
-                    run.log_metrics(frames, metrics | {"charts/stddev": std})
+                    run.log_metrics(frames, {"charts/stddev": std})
 
             if run.evaluation_due():  # every --eval-freq frames, and after the last
                 run.log_evaluation(evaluation())
@@ -689,7 +710,9 @@ class FrameReplayBuffer:
         storage: torch.device | None = None,
     ):
         self.capacity, self.frame_stack, self.n_step, self.gamma = capacity, frame_stack, n_step, gamma
-        self.frames = torch.empty((capacity, *frame_shape), dtype=torch.uint8, device="cpu" if storage is None else storage)
+        self.frames = torch.empty(
+            (capacity, *frame_shape), dtype=torch.uint8, device="cpu" if storage is None else storage
+        )
         self.actions = np.zeros((capacity, act_dim), dtype=np.float32)
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.env_discounts = np.ones(capacity, dtype=np.float32)
@@ -733,7 +756,8 @@ class FrameReplayBuffer:
         return ok & ~open_window
 
     def _stack(self, end: np.ndarray, start: np.ndarray) -> np.ndarray:
-        """The slots [len(end), frame_stack] of the stacks ending at frame counts `end`, repeating the episode's first frame."""
+        """The slots [len(end), frame_stack] of the stacks ending at frame counts `end`, repeating the episode's first
+        frame."""
         offsets = np.arange(self.frame_stack - 1, -1, -1)
         return np.maximum(end[:, None] - offsets, start[:, None]) % self.capacity
 
@@ -764,7 +788,9 @@ class FrameReplayBuffer:
         frame_slots, values = self.indices(j)
         idx = to_device(torch.from_numpy(frame_slots.reshape(-1)), self.frames.device)
         pinned = self.frames.device.type == "cpu" and device.type == "cuda"  # a host gather bound for a GPU
-        stacks = torch.empty((len(idx), *self.frames.shape[1:]), dtype=torch.uint8, device=self.frames.device, pin_memory=pinned)
+        stacks = torch.empty(
+            (len(idx), *self.frames.shape[1:]), dtype=torch.uint8, device=self.frames.device, pin_memory=pinned
+        )
         torch.index_select(self.frames, 0, idx, out=stacks)
         obs, next_obs = stacks.to(device, non_blocking=True).view(2, len(j), -1, *self.frames.shape[2:])
         values = to_device(torch.from_numpy(values).to(torch.get_default_dtype()), device)
@@ -776,7 +802,10 @@ class FrameReplayBuffer:
         the sampling RNG is saved with the other RNGs."""
         n = min(self.written, self.capacity)
         arrays = ("frames", "actions", "rewards", "env_discounts", "episode_start")
-        return {k: filled_part(getattr(self, k), n) for k in arrays} | {"written": self.written, "open_episode": self.open_episode}
+        return {k: filled_part(getattr(self, k), n) for k in arrays} | {
+            "written": self.written,
+            "open_episode": self.open_episode,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.written, self.open_episode = state["written"], state["open_episode"]
@@ -805,13 +834,9 @@ def describe_memory(rb: FrameReplayBuffer) -> str:
     where = "in host memory, committed as the buffer fills" if on_host else f"on {rb.frames.device}, allocated at once"
     return (
         f"replay buffer: {rb.capacity} frames x {per_slot:.0f} B = {rb.nbytes / 2**30:.2f} GiB at capacity "
-        f"({per_slot / frame_bytes:.3f}x one {'x'.join(map(str, rb.frames.shape[1:]))} uint8 frame per slot; "
-        f"frames {where})"
+        f"({per_slot / frame_bytes:.3f}x one {'x'.join(map(str, rb.frames.shape[1:]))} "
+        f"uint8 frame per slot; frames {where})"
     )
-
-
-class ConfigError(ValueError):
-    """A bad command-line value; its message is one sentence for the user."""
 
 
 def check_args(args: Args) -> None:
@@ -819,7 +844,9 @@ def check_args(args: Args) -> None:
     if args.actor_modes not in ActorModes.__args__:
         raise ConfigError(f"--actor-modes must be one of {', '.join(ActorModes.__args__)}, got {args.actor_modes!r}.")
     if args.critic_modes not in CriticModes.__args__:
-        raise ConfigError(f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}.")
+        raise ConfigError(
+            f"--critic-modes must be one of {', '.join(CriticModes.__args__)}, got {args.critic_modes!r}."
+        )
     for flag, kind in (("--actor-norm", args.actor_norm), ("--critic-norm", args.critic_norm)):
         if kind not in NormKind.__args__:
             raise ConfigError(f"{flag} must be one of {', '.join(NormKind.__args__)}, got {kind!r}.")
@@ -828,7 +855,8 @@ def check_args(args: Args) -> None:
     batch_norms = {"bn", "brn"} & {args.actor_norm, args.critic_norm, args.encoder_norm}
     if args.batch_size < 2 and batch_norms:
         raise ConfigError(
-            f"--batch-size {args.batch_size} is too small for {'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
+            f"--batch-size {args.batch_size} is too small for "
+            f"{'/'.join(sorted(batch_norms))}: batch statistics need at least 2 samples."
         )
     if args.batch_size < 1:
         raise ConfigError(f"--batch-size must be positive, got {args.batch_size}.")
@@ -837,11 +865,13 @@ def check_args(args: Args) -> None:
     if args.critic_i_mix_ratio > 0:
         if args.critic_modes[0] != "T" or args.critic_norm not in ("bn", "brn"):
             raise ConfigError(
-                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn and Critic-I in T mode (--critic-modes T..)."
+                "--critic-i-mix-ratio only changes Critic-I's batch statistics, so it needs --critic-norm bn or brn "
+                "and Critic-I in T mode (--critic-modes T..)."
             )
         if args.batch_size // args.critic_i_mix_ratio < 1:
             raise ConfigError(
-                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of at most --batch-size {args.batch_size}."
+                f"--critic-i-mix-ratio {args.critic_i_mix_ratio} mixes in batch_size // ratio = 0 rows; use a ratio of "
+                f"at most --batch-size {args.batch_size}."
             )
     for flag, value in (
         ("--total-timesteps", args.total_timesteps),
@@ -857,7 +887,9 @@ def check_args(args: Args) -> None:
         if value < 1:
             raise ConfigError(f"{flag} must be positive, got {value}.")
     if args.checkpoint_freq < 0:
-        raise ConfigError(f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}.")
+        raise ConfigError(
+            f"--checkpoint-freq must be >= 0 (0 turns periodic checkpoints off), got {args.checkpoint_freq}."
+        )
     for flag, value, interval in (
         ("--seed", args.seed, "[0, inf)"),
         ("--learning-starts", args.learning_starts, "[0, inf)"),
@@ -886,26 +918,31 @@ def check_args(args: Args) -> None:
         given = changed_flags(args, names) if off and args.resume is None else []
         if given:
             raise ConfigError(f"{why}, so {' and '.join(given)} would do nothing: {fix}.")
-    for flag, width in [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]:
+    widths = [("--actor-hidden", w) for w in args.actor_hidden] + [("--critic-hidden", w) for w in args.critic_hidden]
+    for flag, width in widths:
         if width < 1:
             raise ConfigError(f"{flag} widths must be positive, got {width}.")
     if args.learning_starts >= args.total_timesteps:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps} (both in frames), or no update would ever run."
+            f"--learning-starts {args.learning_starts} must be below --total-timesteps {args.total_timesteps} (both in "
+            "frames), or no update would ever run."
         )
     if args.learning_starts // args.action_repeat < args.n_step:
         raise ConfigError(
-            f"--learning-starts {args.learning_starts} frames are {args.learning_starts // args.action_repeat} agent steps, fewer than --n-step {args.n_step}: no complete n-step window exists at the first update."
+            f"--learning-starts {args.learning_starts} frames are {args.learning_starts // args.action_repeat} agent "
+            f"steps, fewer than --n-step {args.n_step}: no complete n-step window exists at the first update."
         )
     if args.buffer_size <= args.frame_stack + args.n_step:
         raise ConfigError(
-            f"--buffer-size {args.buffer_size} cannot hold one frame stack and n-step window; use more than --frame-stack + --n-step = {args.frame_stack + args.n_step} frames."
+            f"--buffer-size {args.buffer_size} cannot hold one frame stack and n-step window; use more than "
+            f"--frame-stack + --n-step = {args.frame_stack + args.n_step} frames."
         )
     try:
         schedule(args.stddev_schedule, 0)
     except ValueError:
         raise ConfigError(
-            f"--stddev-schedule {args.stddev_schedule!r} is not a DrQ-v2 schedule: use a number, linear(init,final,steps) or step_linear(init,final1,steps1,final2,steps2), with stds >= 0 and steps > 0."
+            f"--stddev-schedule {args.stddev_schedule!r} is not a DrQ-v2 schedule: use a number, "
+            "linear(init,final,steps) or step_linear(init,final1,steps1,final2,steps2), with stds >= 0 and steps > 0."
         ) from None
     # the frames alone, for as many slots as this run can fill (DMC episodes are hundreds of agent steps,
     # each adding one first frame)
@@ -914,15 +951,18 @@ def check_args(args: Args) -> None:
         physical = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         if needed > 0.9 * physical:
             raise ConfigError(
-                f"--buffer-size {args.buffer_size} needs {needed / 2**30:.1f} GiB of frames but this machine has {physical / 2**30:.1f} GiB of memory; lower --buffer-size."
+                f"--buffer-size {args.buffer_size} needs {needed / 2**30:.1f} GiB of frames but this machine has "
+                f"{physical / 2**30:.1f} GiB of memory; lower --buffer-size."
             )
     tasks = dmc_tasks()
     if args.env_id not in tasks:
         raise ConfigError(f"unknown --env-id {args.env_id!r}; valid ids are {', '.join(sorted(tasks))}.")
     check_rendering()
-    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):  # Actor-I and Actor-II are the only T passes of the actor
+    # Actor-I and Actor-II are the only T passes of the actor
+    if args.actor_modes == "EE" and args.actor_norm in ("bn", "brn"):
         print(
-            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass normalizes with their initial values.",
+            "warning: with --actor-modes EE no pass updates the actor's running statistics, so every actor pass "
+            "normalizes with their initial values.",
             file=sys.stderr,
         )
 
@@ -997,7 +1037,7 @@ def package_versions() -> dict[str, str]:
 # the batch without a copy. A plain network is an ensemble of one.
 @dataclass(frozen=True)
 class NormConfig:
-    kind: NormKind = "bn"
+    kind: Literal["none", "bn", "brn", "ln"] = "bn"
     position: Literal["after-linear", "before-linear"] = "after-linear"
     momentum: float | None = None  # None: 0.1 for bn, CrossQ's 0.01 for brn
     eps: float | None = None  # None: 1e-5 for bn, CrossQ's 1e-3 for brn
@@ -1046,8 +1086,9 @@ class MemberBatchNorm(nn.BatchNorm1d):
 
 
 def group_norm(x: torch.Tensor, weight: torch.Tensor | None, bias: torch.Tensor | None, eps: float):
-    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a group norm
-    with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached, [members * features]."""
+    """Batch norm's T output for x = [members, features, batch], statistics over the batch, computed as a
+    group norm with one group per member and feature; and the batch mean and 1 / sqrt(var + eps), detached,
+    [members * features]."""
     c, n = x.shape[0] * x.shape[1], x.shape[2]
     if torch.compiler.is_compiling():  # the same math as plain ops, which inductor fuses; its group norm runs slower
         var, mean = torch.var_mean(x.reshape(c, n), dim=1, unbiased=False, keepdim=True)
@@ -1072,7 +1113,14 @@ class BatchRenorm(MemberBatchNorm):
     """
 
     def __init__(
-        self, features: int, momentum: float, eps: float, warmup_steps: int, rmax: float, dmax: float, counts_forwards: bool = True
+        self,
+        features: int,
+        momentum: float,
+        eps: float,
+        warmup_steps: int,
+        rmax: float,
+        dmax: float,
+        counts_forwards: bool = True,
     ):
         super().__init__(features, eps=eps, momentum=momentum)
         self.warmup_steps, self.rmax, self.dmax, self.counts_forwards = warmup_steps, rmax, dmax, counts_forwards
@@ -1146,7 +1194,9 @@ def make_norm(cfg: NormConfig, members: int, features: int) -> nn.Module:
         momentum = 0.01 if cfg.momentum is None else cfg.momentum
         eps = 1e-3 if cfg.eps is None else cfg.eps
         counts_forwards = cfg.brn_count == "forwards"
-        return BatchRenorm(members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards)
+        return BatchRenorm(
+            members * features, momentum, eps, cfg.brn_warmup_steps, cfg.brn_rmax, cfg.brn_dmax, counts_forwards
+        )
     if cfg.kind == "ln":
         return MemberLayerNorm(members, features)
     return nn.Identity()
@@ -1204,19 +1254,92 @@ class MLP(nn.Module):
         return h[..., n:].transpose(1, 2)
 
 
-def set_mode(net: nn.Module, letter: str) -> None:
+def set_mode(net: nn.Module, letter: str, step: str = "") -> None:
     """The paper's mode letter for one step: T = batch statistics (and update the running ones),
-    E = running statistics, nothing updated."""
+    E = running statistics, nothing updated. `step` names the pass that follows (Actor-I, ...) for PassTrace."""
     training = letter == "T"
     # train() walks every submodule: skip it when nothing changes. Under torch.compile always call it: the
     # flags are then set in the graph, not read, so the graph does not depend on the previous step's modes
     if torch.compiler.is_compiling() or net.training != training:
         net.train(training)
+    if step and not torch.compiler.is_compiling():
+        net.__dict__["step_name"] = step  # a plain attribute: no state, nothing a checkpoint saves
 
 
-def count_warmup(net: nn.Module) -> None:
-    """One step of the warm-up of every BatchRenorm layer of `net` that counts updates, not forwards."""
-    for layer in net.modules():
+class PassTrace:
+    """What the norm layers of `nets` did during the updates run inside `with trace:`: each pass in the order it ran,
+    named by the step that set its network's mode (set_mode's `step`), with the mode of each of its batch-norm layers
+    read from the layer as it runs (a forward pre-hook reads its `training` flag), and which networks' running
+    statistics moved. Without hooks (--compile: the passes run inside a graph) only the running statistics."""
+
+    def __init__(self, nets: dict[str, nn.Module | None], hooks: bool = True):
+        self.nets = {name: net for name, net in nets.items() if isinstance(net, nn.Module)}
+        self.passes: list[list] = []  # [step, network, one letter per layer call, index of its last layer]
+        self.moved: set[str] = set()
+        self.use_hooks, self.hooks = hooks, []
+
+    def __enter__(self) -> "PassTrace":
+        self.before = {name: [b.clone() for b in norm_buffers(net)] for name, net in self.nets.items()}
+        batch_norms = nn.modules.batchnorm._BatchNorm
+        for name, net in self.nets.items() if self.use_hooks else ():
+            layers = [m for m in net.modules() if isinstance(m, batch_norms)]
+            self.hooks += [
+                layer.register_forward_pre_hook(self.recorder(name, net, i)) for i, layer in enumerate(layers)
+            ]
+        return self
+
+    def recorder(self, name: str, net: nn.Module, index: int):
+        def record(layer: nn.Module, inputs) -> None:
+            step, last = net.__dict__.get("step_name", "?"), self.passes[-1] if self.passes else None
+            if last is None or last[:2] != [step, name] or index <= last[3]:  # a new pass starts at its first layer
+                self.passes.append([step, name, "", -1])
+            self.passes[-1][2] += "T" if layer.training else "E"
+            self.passes[-1][3] = index
+
+        return record
+
+    def __exit__(self, *exc) -> None:
+        for hook in self.hooks:
+            hook.remove()
+        self.hooks = []
+        for name, net in self.nets.items():
+            if any(not torch.equal(a, b) for a, b in zip(self.before[name], norm_buffers(net), strict=True)):
+                self.moved.add(name)
+
+    def line(self) -> str:
+        """E.g. "first update: Actor-II T (actor), ..., Critic-I E (qf); running stats moved: actor, qf"."""
+        modes = [(step, m[0] if len(set(m)) == 1 else f"mixed {m}", name) for step, name, m, _ in self.passes]
+        passes = ", ".join(f"{step} {mode} ({name})" for step, mode, name in modes) or "no batch-norm layer ran"
+        if not self.use_hooks:
+            passes = "its passes ran inside torch.compile graphs, whose modes no hook sees"
+        moved = ", ".join(name for name in self.nets if name in self.moved) or "none"
+        return f"first update: {passes}; running stats moved: {moved}"
+
+
+def show_first_update(nets: NamedTuple, update_critic, update_actor, compiled: bool = False):
+    """update_critic and update_actor, the first call of each traced by a PassTrace of the networks `nets`, whose line
+    is printed once both have run: a run shows in its own console the modes its passes ran in."""
+    trace, pending = PassTrace(nets._asdict(), hooks=not compiled), {"critic", "actor"}
+
+    def traced(which: str, update):
+        def call(*args, **kwargs):
+            if which not in pending:
+                return update(*args, **kwargs)
+            with trace:
+                result = update(*args, **kwargs)
+            pending.discard(which)
+            if not pending:
+                print(trace.line(), flush=True)
+            return result
+
+        return call
+
+    return traced("critic", update_critic), traced("actor", update_actor)
+
+
+def count_warmup(*nets: nn.Module) -> None:
+    """One step of the warm-up of every BatchRenorm layer of `nets` that counts updates, not forwards."""
+    for layer in (layer for net in nets for layer in net.modules()):
         if isinstance(layer, BatchRenorm) and not layer.counts_forwards:
             layer.count_step()
 
@@ -1243,8 +1366,189 @@ def update_target(online: nn.Module, target: nn.Module, tau: float, norm_stats: 
 # ---- end of pasted block ----
 
 
-# ---- pasted block: checkpoints (identical in every script) ----
-# A checkpoint is one torch.save file, <run dir>/checkpoints/step_<N>.pt, holding everything the run's
+# ---- pasted block: Q bias (identical in every script) ----
+# The Q-bias estimates (DESIGN.md section 6): the authors' normalized bias for DDPG and DrQ-v2, REDQ's for a soft
+# critic; each script's evaluate (DDPG, DrQ-v2) or estimate_soft_q_bias runs the episodes and calls one of these.
+def discounted_returns(rewards: list[float], gamma: float) -> np.ndarray:
+    """The discounted Monte-Carlo return of every step of one episode, summed up to the episode's end."""
+    returns, g = np.zeros(len(rewards)), 0.0
+    for t in reversed(range(len(rewards))):
+        g = rewards[t] + gamma * g
+        returns[t] = g
+    return returns
+
+
+def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """The normalized Q bias of the authors' cal_est_bias, (Q(s,a) - G) / (|mean G| + 1e-3), over every state of the
+    evaluation episodes (their rule: no state is left out, returns end with the episode): its mean and std."""
+    bias = (q - returns) / (abs(returns.mean()) + 1e-3)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
+# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
+# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
+# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
+# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
+SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
+
+
+def soft_returns(
+    rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False
+) -> np.ndarray:
+    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to the
+    episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
+    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds it
+    at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
+    Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
+    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias curve),
+    G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's entropy more
+    than the soft target y = r + gamma (Q' - alpha log pi') holds."""
+    if same_step:
+        return discounted_returns(
+            list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma
+        )
+    extra = np.zeros(len(rewards))
+    for t in reversed(range(len(rewards) - n)):
+        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
+    return discounted_returns(rewards, gamma) + extra
+
+
+def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
+    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
+    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
+    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
+
+
+# ---- end of pasted block: Q bias ----
+
+
+# ---- pasted block: run (identical in every script) ----
+# Everything a training run does besides learning: the flags' checks and the console, checkpoints, and the Run. main
+# calls, in this order: Run(args, check_args, inert_flags, package_versions, env_note) before anything is built;
+# run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
+# run.log_episode, run.metrics |= ..., run.count_update, run.log_metrics, run.evaluation_due and run.log_evaluation
+# in it. The block is one unit: what it needs of the script comes in as Run's parameters, and `args` is the
+# script's Args dataclass.
+class ConfigError(ValueError):
+    """A bad command-line value; its message is one sentence for the user."""
+
+
+def changed_flags(args: "Args", names: tuple[str, ...]) -> list[str]:
+    """Those of the fields `names` that are set away from their defaults, as the command line writes them."""
+    defaults = type(args)()
+    return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) != getattr(defaults, name)]
+
+
+def check_range(flag: str, value: float | None, interval: str) -> None:
+    """Refuse a number outside `interval`, written as in mathematics: "[0, 1]", "(0, 1]", "(0, inf)", "[0, inf)".
+    None (a default chosen later) passes; NaN never does."""
+    if value is None:
+        return
+    low, high = (float(v) for v in interval[1:-1].split(","))
+    above = value > low if interval[0] == "(" else value >= low
+    below = value < high if interval[-1] == ")" else value <= high
+    if not (above and below):
+        raise ConfigError(f"{flag} must be in {interval}, got {value}.")
+
+
+def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
+    """Seed python, numpy and torch, choose the device and set determinism. cuBLAS is deterministic only when
+    CUBLAS_WORKSPACE_CONFIG is set before its first call, so it is set before determinism is switched on; on CUDA
+    an op without a deterministic kernel warns instead of raising (warn_only)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    device = torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
+    # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
+    # makes, at the cost of a pass over each allocation
+    torch.utils.deterministic.fill_uninitialized_memory = False
+    torch.backends.cudnn.deterministic = deterministic
+    torch.backends.cudnn.benchmark = False
+    return device
+
+
+def show_warnings_once() -> None:
+    """Each distinct warning once per run, and none of gymnasium's "The environment Humanoid-v4 is out of date": the
+    paper ran the MuJoCo v4 tasks, on purpose, and the startup line says so (Run's `about`). Python's "once" filter
+    forgets what it showed whenever the filter list changes (lazy imports inside torch add filters), so the messages
+    already shown are remembered here."""
+    show = getattr(warnings.showwarning, "__wrapped__", warnings.showwarning)  # no stacking over repeated main()s
+    shown = set()
+
+    def once(message, category, filename, lineno, file=None, line=None):
+        if (str(message), category) not in shown:
+            shown.add((str(message), category))
+            show(message, category, filename, lineno, file, line)
+
+    once.__wrapped__ = show
+    warnings.showwarning = once
+    warnings.filterwarnings("once")
+    warnings.filterwarnings("ignore", r".*The environment \S+-v4 is out of date", DeprecationWarning)
+
+
+class Progress:
+    """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
+    the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
+    ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
+
+    def __init__(
+        self,
+        total: int,
+        start: int = 0,
+        unit: str = "step",
+        every_s: float = 60.0,
+        stream=None,
+        window_s: float = 120.0,
+    ):
+        self.stream = stream or sys.stdout
+        self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
+        self.every_s = 0.5 if self.tty else every_s
+        self.marks = [(time.time(), start)]  # (time, step) of the lines shown, back to one at least window_s old
+        self.shown = self.marks[0][0]
+        self.last_return: float | None = None
+        self.warmup_until: int | None = None  # while set, the ETA waits for the updates, which start at this step
+
+    def restart(self, step: int) -> None:
+        """Measure the rate from `step` on."""
+        self.marks = [(time.time(), step)]
+
+    def step(self, step: int) -> None:
+        """Call once per step: it only reads the clock, unless a line is due."""
+        now = time.time()
+        if now - self.shown >= self.every_s:
+            self.shown = now
+            self.write(self.line(step, now), end="\r" if self.tty else "\n")
+
+    def line(self, step: int, now: float) -> str:
+        while len(self.marks) > 1 and now - self.marks[1][0] >= self.window_s:
+            self.marks.pop(0)
+        mark_time, mark_step = self.marks[0]
+        self.marks.append((now, step))
+        sps = (step - mark_step) / max(now - mark_time, 1e-9)
+        eta = (self.total - step) / sps if sps > 0 else math.inf
+        ret = "-" if self.last_return is None else f"{self.last_return:.1f}"
+        if self.warmup_until is not None:
+            eta_text = f"after the warm-up (updates start at {self.unit} {self.warmup_until})"
+        elif not math.isfinite(eta):
+            eta_text = "?"
+        else:
+            eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
+        return (
+            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  "
+            f"{sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
+        )
+
+    def write(self, text: str, end: str = "\n") -> None:
+        """A line of its own (an evaluation, a message), clearing the live line first."""
+        pad = "\r\033[K" if self.tty else ""
+        print(pad + text, end=end, file=self.stream, flush=True)
+
+
+# Checkpoints. A checkpoint is one torch.save file, <run dir>/checkpoints/step_<N>.pt, holding everything the run's
 # future depends on: the state dicts of networks, optimizers and replay buffer, plain tensors (log-alpha),
 # every RNG state, the loop's counters and clocks, and the run's config. The two newest are kept, so a
 # file broken on disk still leaves the one before it.
@@ -1281,7 +1585,10 @@ def read_checkpoint(path: str) -> dict:
     if os.path.isdir(path):
         found = checkpoint_files(os.path.join(path, "checkpoints"))
         if not found:
-            raise ConfigError(f"--resume {path}: the run directory holds no checkpoints/step_*.pt (was it run with --checkpoint-freq 0?).")
+            raise ConfigError(
+                f"--resume {path}: the run directory holds no "
+                "checkpoints/step_*.pt (was it run with --checkpoint-freq 0?)."
+            )
         path = found[-1]
     if not os.path.isfile(path):
         raise ConfigError(f"--resume {path}: no such checkpoint file or run directory.")
@@ -1296,7 +1603,8 @@ def read_checkpoint(path: str) -> dict:
     if ckpt["format"] != CHECKPOINT_FORMAT:
         relation = "newer" if ckpt["format"] > CHECKPOINT_FORMAT else "older"
         raise ConfigError(
-            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume it with the script version that wrote it."
+            f"checkpoint {path} has format {ckpt['format']}, {relation} than this script's {CHECKPOINT_FORMAT}: resume "
+            "it with the script version that wrote it."
         )
     if ckpt["script"] != os.path.basename(__file__):
         raise ConfigError(f"checkpoint {path} was written by {ckpt['script']}, not {os.path.basename(__file__)}.")
@@ -1304,7 +1612,7 @@ def read_checkpoint(path: str) -> dict:
     return ckpt
 
 
-def resume_args(args: Args) -> tuple[Args, dict | None]:
+def resume_args(args: "Args") -> "tuple[Args, dict | None]":
     """With --resume: the checkpoint and its run's config, updated with the flags given here that differ from
     their defaults; refused if one of them would change the run (anything outside RESUMABLE_FLAGS)."""
     if args.resume is None:
@@ -1315,7 +1623,8 @@ def resume_args(args: Args) -> tuple[Args, dict | None]:
     refused = sorted(f"--{k.replace('_', '-')}" for k in changed if k not in RESUMABLE_FLAGS)
     if refused:
         raise ConfigError(
-            f"cannot resume {ckpt['path']} with {', '.join(refused)} changed: that would change the run (on resume only "
+            f"cannot resume {ckpt['path']} with {', '.join(refused)} "
+            "changed: that would change the run (on resume only "
             f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE_FLAGS)} may differ)."
         )
     merged = {k: saved.get(k, v) for k, v in given.items()} | changed | {"resume": ckpt["path"]}
@@ -1342,7 +1651,8 @@ def rng_state(generators: dict) -> dict:
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
         "generators": {
-            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state for name, g in generators.items()
+            name: g.get_state() if isinstance(g, np.random.RandomState) else g.bit_generator.state
+            for name, g in generators.items()
         },
     }
 
@@ -1368,7 +1678,7 @@ def filled_part(t: torch.Tensor | np.ndarray, n: int) -> torch.Tensor:
     return t[:n].cpu() if t.is_cuda else torch.from_numpy(t.numpy()[:n])
 
 
-def save_checkpoint(run_dir: str, step: int, args: Args, saved: dict, generators: dict, loop: dict) -> str:
+def save_checkpoint(run_dir: str, step: int, args: "Args", saved: dict, generators: dict, loop: dict) -> str:
     """Write <run dir>/checkpoints/step_<step>.pt atomically: a temporary file in the same directory,
     fsync, rename. Only then is the oldest of three removed, so a kill at any point loses nothing.
 
@@ -1445,179 +1755,21 @@ class StopSignals:
             signal.signal(s, handler)
 
 
-# ---- end of pasted block: checkpoints ----
-
-
-# ---- pasted block: run setup and console (identical in every script) ----
-def changed_flags(args: Args, names: tuple[str, ...]) -> list[str]:
-    """Those of the fields `names` that are set away from their defaults, as the command line writes them."""
-    defaults = type(args)()
-    return [f"--{name.replace('_', '-')}" for name in names if getattr(args, name) != getattr(defaults, name)]
-
-
-def check_range(flag: str, value: float | None, interval: str) -> None:
-    """Refuse a number outside `interval`, written as in mathematics: "[0, 1]", "(0, 1]", "(0, inf)", "[0, inf)".
-    None (a default chosen later) passes; NaN never does."""
-    if value is None:
-        return
-    low, high = (float(v) for v in interval[1:-1].split(","))
-    above = value > low if interval[0] == "(" else value >= low
-    below = value < high if interval[-1] == ")" else value <= high
-    if not (above and below):
-        raise ConfigError(f"{flag} must be in {interval}, got {value}.")
-
-
-def setup_torch(seed: int, cuda: bool, deterministic: bool) -> torch.device:
-    """Seed python, numpy and torch, choose the device and set determinism. cuBLAS is deterministic only when
-    CUBLAS_WORKSPACE_CONFIG is set before its first call, so it is set before determinism is switched on; on CUDA
-    an op without a deterministic kernel warns instead of raising (warn_only)."""
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    device = torch.device("cuda" if cuda and torch.cuda.is_available() else "cpu")
-    if deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-    torch.use_deterministic_algorithms(deterministic, warn_only=device.type == "cuda")
-    # determinism also fills every new empty tensor with NaN, a check for reads of uninitialized memory that no step
-    # makes, at the cost of a pass over each allocation
-    torch.utils.deterministic.fill_uninitialized_memory = False
-    torch.backends.cudnn.deterministic = deterministic
-    torch.backends.cudnn.benchmark = False
-    return device
-
-
-def show_warnings_once() -> None:
-    """Each distinct warning once per run (gymnasium's v4 deprecation warning comes from every gym.make). Python's
-    "once" filter forgets what it showed whenever the filter list changes (lazy imports inside torch add filters),
-    so the messages already shown are remembered here."""
-    show = getattr(warnings.showwarning, "__wrapped__", warnings.showwarning)  # no stacking over repeated main()s
-    shown = set()
-
-    def once(message, category, filename, lineno, file=None, line=None):
-        if (str(message), category) not in shown:
-            shown.add((str(message), category))
-            show(message, category, filename, lineno, file, line)
-
-    once.__wrapped__ = show
-    warnings.showwarning = once
-    warnings.filterwarnings("once")
-
-
-def discounted_returns(rewards: list[float], gamma: float) -> np.ndarray:
-    """The discounted Monte-Carlo return of every step of one episode, summed up to the episode's end."""
-    returns, g = np.zeros(len(rewards)), 0.0
-    for t in reversed(range(len(rewards))):
-        g = rewards[t] + gamma * g
-        returns[t] = g
-    return returns
-
-
-def q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
-    """The normalized Q bias of the authors' cal_est_bias, (Q(s,a) - G) / (|mean G| + 1e-3), over every state of the
-    evaluation episodes (their rule: no state is left out, returns end with the episode): its mean and std."""
-    bias = (q - returns) / (abs(returns.mean()) + 1e-3)
-    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
-
-
-# The Q bias of a soft critic (SAC, CrossQ, SD-SAC) is REDQ's estimate (Chen et al., 2021, redq/utils/bias_utils.py
-# get_mc_return_with_entropy_on_reset), which the authors' CrossQ runs log (their CrossQ scripts pass -eval_qbias 1;
-# their SAC scripts do not, and train.py adds the estimate only when it is set): stochastic episodes from a reset,
-# each giving its first SOFT_Q_BIAS_CUTOFF states, until at least SOFT_Q_BIAS_STATES states.
-SOFT_Q_BIAS_STATES, SOFT_Q_BIAS_CUTOFF = 1000, 350
-
-
-def soft_returns(rewards: list[float], bonuses: list[float], gamma: float, n: int = 1, same_step: bool = False) -> np.ndarray:
-    """The soft Monte-Carlo return of every step of one episode, the value a soft critic regresses on, summed up to
-    the episode's end (no bootstrap, as REDQ): G_t = sum_{k>=t} gamma^(k-t) r_k + sum_{j>=1, t+jn<T} gamma^(jn) b_{t+jn}.
-    b_k is state k's entropy bonus (SAC: -alpha log pi(a_k|s_k); SD-SAC: alpha H(pi(.|s_k))); an n-step target adds
-    it at its bootstrap state s_{t+n} only. For n = 1 this is REDQ's G_t = r_t + gamma (G_{t+1} - alpha log pi_{t+1}):
-    Q(s_t, a_t) holds no bonus for a_t itself. same_step: the authors' JAX port of it (their
-    actor_critic_evaluation_callback.py, which their CrossQ runs ran; the paper shows no SAC or CrossQ Q-bias
-    curve), G_t = sum_{k>=t} gamma^(k-t) (r_k + b_k) with b_{T-1} = 0: r_t paired with a_t's own bonus, one step's
-    entropy more than the soft target y = r + gamma (Q' - alpha log pi') holds."""
-    if same_step:
-        return discounted_returns(list(np.asarray(rewards) + np.append(np.asarray(bonuses[:-1], dtype=float), 0.0)), gamma)
-    extra = np.zeros(len(rewards))
-    for t in reversed(range(len(rewards) - n)):
-        extra[t] = gamma**n * (bonuses[t + n] + extra[t + n])
-    return discounted_returns(rewards, gamma) + extra
-
-
-def soft_q_bias(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
-    """REDQ's normalized Q bias, (Q(s, a) - G) / max(|G|, 10) per state, over the estimate's states: its mean and std
-    (under the tags of q_bias, which the other scripts log; the README says which estimate each script logs)."""
-    bias = (q - returns) / np.maximum(np.abs(returns), 10.0)
-    return {"diagnostics/q_bias_mean": float(bias.mean()), "diagnostics/q_bias_std": float(bias.std())}
-
-
-class Progress:
-    """Progress of a long run on the console: a live line on a terminal, a plain line every `every_s` seconds when
-    the output is a file (SLURM logs). Each shows step/total, the last episode's return, and the steps per second and
-    ETA over the last `window_s` seconds or so (restart() drops the steps before, the warm-up's fast random ones)."""
-
-    def __init__(self, total: int, start: int = 0, unit: str = "step", every_s: float = 60.0, stream=None, window_s: float = 120.0):
-        self.stream = stream or sys.stdout
-        self.total, self.unit, self.tty, self.window_s = total, unit, self.stream.isatty(), window_s
-        self.every_s = 0.5 if self.tty else every_s
-        self.marks = [(time.time(), start)]  # (time, step) of the lines shown, back to one at least window_s old
-        self.shown = self.marks[0][0]
-        self.last_return: float | None = None
-        self.warmup_until: int | None = None  # while set, the ETA waits for the updates, which start at this step
-
-    def restart(self, step: int) -> None:
-        """Measure the rate from `step` on."""
-        self.marks = [(time.time(), step)]
-
-    def step(self, step: int) -> None:
-        """Call once per step: it only reads the clock, unless a line is due."""
-        now = time.time()
-        if now - self.shown >= self.every_s:
-            self.shown = now
-            self.write(self.line(step, now), end="\r" if self.tty else "\n")
-
-    def line(self, step: int, now: float) -> str:
-        while len(self.marks) > 1 and now - self.marks[1][0] >= self.window_s:
-            self.marks.pop(0)
-        mark_time, mark_step = self.marks[0]
-        self.marks.append((now, step))
-        sps = (step - mark_step) / max(now - mark_time, 1e-9)
-        eta = (self.total - step) / sps if sps > 0 else math.inf
-        ret = "-" if self.last_return is None else f"{self.last_return:.1f}"
-        if self.warmup_until is not None:
-            eta_text = f"after the warm-up (updates start at {self.unit} {self.warmup_until})"
-        elif not math.isfinite(eta):
-            eta_text = "?"
-        else:
-            eta_text = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 86400 else f"{eta / 86400:.1f} days"
-        return (
-            f"{self.unit} {step}/{self.total} ({100 * step / self.total:.1f}%)  {sps:.1f} {self.unit}s/s  last return {ret}  ETA {eta_text}"
-        )
-
-    def write(self, text: str, end: str = "\n") -> None:
-        """A line of its own (an evaluation, a message), clearing the live line first."""
-        pad = "\r\033[K" if self.tty else ""
-        print(pad + text, end=end, file=self.stream, flush=True)
-
-
-# ---- end of pasted block: run setup and console ----
-
-
-# ---- pasted block: run (identical in every script) ----
-# Everything a training run does besides learning, for main to call in this order: Run(args) before anything is
-# built; run.resume() and `with run.start():` once the networks are; `for step in run.steps():` as the loop, with
-# run.log_episode, run.log_metrics, run.evaluation_due and run.log_evaluation in it. It calls the script's own
-# check_args, inert_flags and package_versions.
 class Run:
     """One training run: its directory (config.json, TensorBoard, checkpoints, summary.json), seeding, resume, the
     console, stop signals, divergence, and when to evaluate and to write checkpoints."""
 
-    def __init__(self, args: Args):
+    def __init__(self, args: "Args", check, inert, versions, about=None):
         """Take a resumed run's flags (--resume), check them, then make the run directory, config.json and the
-        TensorBoard writer and seed the RNGs: all before any environment or network exists."""
+        TensorBoard writer and seed the RNGs: all before any environment or network exists. From the script:
+        check(args) refuses bad flags (ConfigError), inert(args) names the flags given that do nothing with these
+        networks, versions() the package versions config.json records, about(args) (optional) a word on the
+        environment for the startup line."""
         show_warnings_once()
         self.args, self.ckpt = resume_args(args)
         args, self.resumed = self.args, self.ckpt is not None
-        check_args(args)
+        check(args)
+        self.inert, self.about = inert, about
         name = f"{args.env_id.replace('/', '-')}__{args.exp_name}__{args.seed}__{int(time.time())}"
         self.dir = checkpoint_run_dir(self.ckpt) if self.ckpt else os.path.join("runs", name)
         if args.track:
@@ -1636,16 +1788,25 @@ class Run:
             )
         os.makedirs(self.dir, exist_ok=True)
         with open(os.path.join(self.dir, "config.json"), "w") as f:
-            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": package_versions()}, f, indent=2)
+            json.dump({"script": os.path.basename(__file__), "args": asdict(args), "versions": versions()}, f, indent=2)
         # on resume, TensorBoard drops the events the killed run wrote after its checkpoint
         self.writer = SummaryWriter(self.dir, purge_step=self.ckpt["step"] if self.ckpt else None)
         if not self.ckpt:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+            self.writer.add_text(
+                "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+            )
         self.device = setup_torch(args.seed, args.cuda, args.torch_deterministic)
         self.video_dir = os.path.join(self.dir, "videos") if args.capture_video else None
-        self.summary = {"status": "running", "steps": 0, "updates": 0, "final_eval_return": None, "best_eval_return": None}
-        self.metrics: dict = {}  # the latest value of each logged loss, which checkpoints save
-        self.counters: dict[str, int] = {}  # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.summary = {
+            "status": "running",
+            "steps": 0,
+            "updates": 0,
+            "final_eval_return": None,
+            "best_eval_return": None,
+        }
+        self.metrics: dict = {}  # the latest value of each loss and diagnostic: main updates it, checkpoints save it
+        # a script's own loop counters that checkpoints save (e.g. its next log step)
+        self.counters: dict[str, int] = {}
         self.update_start, self.eval_time, self.eval_pending, self.in_step = None, 0.0, False, False
 
     def resume(self, saved: dict, generators: dict) -> None:
@@ -1669,9 +1830,12 @@ class Run:
         self.progress = Progress(self.args.total_timesteps, self.summary["steps"], unit)
         self.progress.warmup_until = self.args.learning_starts if self.update_start is None else None
         begun = f"resumed {self.ckpt['path']} at {unit} {self.summary['steps']}" if self.ckpt else f"run {self.dir}"
-        inert = inert_flags(self.args)  # given, but idle with these networks (a sweep gives every cell the same flags)
+        inert = self.inert(self.args)  # given, but idle with these networks (a sweep gives every cell the same flags)
         idle = f"; these flags do nothing here: {', '.join(inert)}" if inert else ""
-        self.progress.write(f"{begun} on {self.device}; follow it with: tensorboard --logdir {os.path.dirname(self.dir)}{idle}")
+        note = self.about(self.args) if self.about else ""
+        about = f"; {note}" if note else ""
+        logdir = os.path.dirname(self.dir)
+        self.progress.write(f"{begun} on {self.device}{about}; follow it with: tensorboard --logdir {logdir}{idle}")
         self.stop = StopSignals()
         return self
 
@@ -1691,7 +1855,9 @@ class Run:
                 self.update_start = time.time()  # update SPS counts neither the warm-up nor evaluations
                 self.progress.restart(step * every)
                 self.progress.warmup_until = None
-                self.progress.write(f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here")
+                self.progress.write(
+                    f"updates start now: {self.unit} {step * every}; {self.unit}s/s and the ETA count from here"
+                )
             self.summary["steps"], self.in_step = (step + 1) * every, True
             yield step
             self.in_step = False
@@ -1716,10 +1882,16 @@ class Run:
         self.writer.add_scalar("charts/episodic_length", length, step)
         self.progress.last_return = float(episodic_return)
 
-    def log_metrics(self, step: int, metrics: dict) -> None:
-        """Write the losses and diagnostics (device tensors: this is the loop's only host sync) and charts/SPS at
-        `step`. A value that is not finite ends the run as diverged after this step."""
-        values = {k: float(v) for k, v in metrics.items()}
+    def count_update(self) -> int:
+        """One more update (summary.json's count, and update SPS); the count so far."""
+        self.summary["updates"] += 1
+        return self.summary["updates"]
+
+    def log_metrics(self, step: int, extra: dict | None = None) -> None:
+        """Write the latest losses and diagnostics, self.metrics (which main updates and checkpoints save), and `extra`
+        (device tensors: this is the loop's only host sync) and charts/SPS at `step`. A value that is not finite ends
+        the run as diverged after this step."""
+        values = {k: float(v) for k, v in (self.metrics | (extra or {})).items()}
         for k, v in values.items():
             self.writer.add_scalar(k, v, step)
         self.writer.add_scalar("charts/SPS", int(self.summary["steps"] / (time.time() - self.start_time)), step)
@@ -1765,7 +1937,12 @@ class Run:
     def checkpoint(self) -> str:
         saved = {k: v for k, v in self.saved.items() if k != "buffer" or self.args.checkpoint_buffer}
         clock = clock_state(self.start_time, self.update_start, self.eval_time)
-        loop = {"summary": self.summary, "metrics": self.metrics, "clock": clock, "eval_due": self.eval_pending} | self.counters
+        loop = {
+            "summary": self.summary,
+            "metrics": self.metrics,
+            "clock": clock,
+            "eval_due": self.eval_pending,
+        } | self.counters
         return save_checkpoint(self.dir, self.summary["steps"], self.args, saved, self.generators, loop)
 
     def __exit__(self, kind, error, traceback) -> bool:

@@ -43,7 +43,9 @@ def update_step(norm: str):
     spec.loader.exec_module(m)
     args = m.Args(env_id="Hopper-v4", cuda=False, actor_norm=norm, critic_norm=norm)
     env = HopperSizes()
-    actor = m.Actor(env, args.actor_hidden, m.norm_config(args, norm), args.log_std_bounds, args.log_std_clip, args.log_prob)
+    actor = m.Actor(
+        env, args.actor_hidden, m.norm_config(args, norm), args.log_std_bounds, args.log_std_clip, args.log_prob
+    )
     qf = m.TwinCritic(env, args.critic_hidden, m.norm_config(args, norm))
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_alpha = torch.tensor(0.0, requires_grad=True)
@@ -148,7 +150,9 @@ def main() -> None:
     best = {name: min(t) for name, t in times.items()}
     print(f"sac_mabn.py's update alone, Hopper-v4 sizes, {opts.threads} thread(s), {opts.rounds} rounds of 20 steps")
     for name, t in times.items():
-        print(f"{name:6s} min {best[name]:6.2f} ms  median {statistics.median(t):6.2f} ms  none / this {best['none'] / best[name]:.3f}")
+        print(
+            f"{name:6s} min {best[name]:6.2f} ms  median {statistics.median(t):6.2f} ms  none / this {best['none'] / best[name]:.3f}"
+        )
 
 
 if __name__ == "__main__":

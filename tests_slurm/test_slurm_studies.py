@@ -53,7 +53,9 @@ RUN = {
 PREEMPTED, REQUEUED, KILLED, UNTOUCHED = RUN.values()
 
 
-def study_cli(out: Path, configs: list[str], seeds: list[str], scale: str, extra: dict[str, str], *flags: str) -> list[str]:
+def study_cli(
+    out: Path, configs: list[str], seeds: list[str], scale: str, extra: dict[str, str], *flags: str
+) -> list[str]:
     cli = [sys.executable, str(ROOT / "benchmark" / "studies.py"), STUDY, "--configs", *configs, "--seeds", *seeds]
     cli += ["--scale", scale, "--out", out.name, *flags]  # run in out.parent: --out as a user types it
     return cli + [arg for flag, value in (TINY | extra).items() for arg in ("--set", f"{flag}={value}")]
@@ -68,7 +70,9 @@ def slurm(*command: str) -> None:
 
 
 def squeue_ids() -> set[str]:
-    listing = subprocess.run(["squeue", "--me", "-h", "-r", "-t", "all", "-O", "JobArrayID:64"], capture_output=True, text=True, timeout=30)
+    listing = subprocess.run(
+        ["squeue", "--me", "-h", "-r", "-t", "all", "-O", "JobArrayID:64"], capture_output=True, text=True, timeout=30
+    )
     return set(listing.stdout.split())
 
 
@@ -128,7 +132,16 @@ def faults(tmp_path_factory) -> Faults:
     base = tmp_path_factory.mktemp("slurm")
     out, checkpoints = base / "results", {"checkpoint-freq": "500"}
     cli = study_cli(
-        out, ["Critic-I-T", "Critic-I-E"], ["1", "2"], SCALE, checkpoints, "--slurm", "--partition", PARTITION, "--workers", "2"
+        out,
+        ["Critic-I-T", "Critic-I-E"],
+        ["1", "2"],
+        SCALE,
+        checkpoints,
+        "--slurm",
+        "--partition",
+        PARTITION,
+        "--workers",
+        "2",
     )
     study = Study(cli, out, base / "first.log")
     try:
@@ -160,7 +173,9 @@ def faults(tmp_path_factory) -> Faults:
     local_cli = study_cli(local_out, ["Critic-I-E"], ["2"], SCALE, checkpoints, "--workers", "1")
     local = subprocess.run(local_cli, capture_output=True, text=True, env=env(), cwd=base, timeout=300)
     assert local.returncode == 0, local.stdout + local.stderr
-    return Faults(out, first, (again.returncode, again.stdout + again.stderr), jobs, seen, killed_at, local_out / UNTOUCHED)
+    return Faults(
+        out, first, (again.returncode, again.stdout + again.stderr), jobs, seen, killed_at, local_out / UNTOUCHED
+    )
 
 
 def lines_of(console: str, key: str) -> list[str]:
@@ -206,7 +221,9 @@ def test_study_runs_as_array_tasks_and_leaves_what_the_local_executor_leaves(fau
     # the console names the states it saw at its looks every SLURM_POLL_S (10 s): a job shorter than that may
     # show no running line of its own, but some of the four do
     said = [line for key in faults.jobs for line in lines_of(console, key)]
-    assert any(line.startswith("pending (job ") for line in said) and any(line.startswith("running (job ") for line in said), said
+    assert any(line.startswith("pending (job ") for line in said) and any(
+        line.startswith("running (job ") for line in said
+    ), said
     slurm_run, local_run = faults.out / UNTOUCHED, faults.local
 
     def layout(folder: Path) -> list[str]:
@@ -217,7 +234,8 @@ def test_study_runs_as_array_tasks_and_leaves_what_the_local_executor_leaves(fau
     assert read_json(slurm_run / "study_run.json") == read_json(local_run / "study_run.json")
     timing = ("wall_time_s", "update_sps")
     summaries = [
-        {k: v for k, v in read_json(next(f.glob("runs/*/summary.json"))).items() if k not in timing} for f in (slurm_run, local_run)
+        {k: v for k, v in read_json(next(f.glob("runs/*/summary.json"))).items() if k not in timing}
+        for f in (slurm_run, local_run)
     ]
     assert summaries[0] == summaries[1]  # the same run, to the last digit of its returns
     assert lines_of(console, UNTOUCHED)[-1] == "completed"
@@ -251,7 +269,9 @@ def test_a_hard_kill_fails_the_run_and_the_study_run_again_resumes_it(faults):
     # the study run again watches the dead job, and reports the run failed again instead of submitting it
     code, console = faults.first
     said = lines_of(console, KILLED)
-    assert code == 1 and re.fullmatch(r"failed \(SLURM job \S+ ended FAILED without a result; see \S+\)", said[-1]), said
+    assert code == 1 and re.fullmatch(r"failed \(SLURM job \S+ ended FAILED without a result; see \S+\)", said[-1]), (
+        said
+    )
     assert "4 runs: 0 already done (skipped), 3 run or submitted, 1 failed" in console
     code, console = faults.again
     assert code == 0 and "4 runs: 3 already done (skipped), 1 run or submitted, 0 failed" in console, console
@@ -269,17 +289,23 @@ def test_no_wait_returns_once_submitted_and_the_same_command_watches_the_queued_
     cli = study_cli(out, ["Origin"], ["2"], SCALE, {}, "--slurm", "--partition", PARTITION)
     try:
         started = time.time()
-        submitted = subprocess.run([*cli, "--no-wait"], capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=120)
+        submitted = subprocess.run(
+            [*cli, "--no-wait"], capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=120
+        )
         returned_s = time.time() - started
         watched = subprocess.run(cli, capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=300)
     finally:
         cancel_left(out)
     key = f"{STUDY}/ddpg__Pendulum-v1__Origin__2"
     (job_id,) = job_ids(out).values()
-    assert submitted.returncode == 0 and lines_of(submitted.stdout, key) == [f"submitted (job {job_id})"], submitted.stdout
+    assert submitted.returncode == 0 and lines_of(submitted.stdout, key) == [f"submitted (job {job_id})"], (
+        submitted.stdout
+    )
     assert returned_s < 30  # the run takes longer than that in its job
     said = lines_of(watched.stdout, key)
-    assert watched.returncode == 0 and said[0] == f"already submitted (job {job_id}), not submitted again", watched.stdout
+    assert watched.returncode == 0 and said[0] == f"already submitted (job {job_id}), not submitted again", (
+        watched.stdout
+    )
     assert said[-1] == "completed" and [p.name for p in (out / "_submitit").iterdir() if p.is_dir()] == [job_id]
     assert_completed_once(out / key, TOTAL)
 
@@ -303,7 +329,9 @@ def test_a_job_that_hits_its_time_limit_is_requeued_and_resumes(tmp_path):
     # steps at this machine's speed now (shared cores: 180 to 600 steps/s here), so that it comes while it updates
     scale = min(max(round(steps_per_second(tmp_path / "speed") * 90 / 5000) / 10, 0.4), 2.0)  # of 50k steps
     out = tmp_path / "results"
-    cli = study_cli(out, ["Origin"], ["1"], f"{scale:g}", {"checkpoint-freq": "100000"}, "--slurm", "--partition", PARTITION)
+    cli = study_cli(
+        out, ["Origin"], ["1"], f"{scale:g}", {"checkpoint-freq": "100000"}, "--slurm", "--partition", PARTITION
+    )
     cli += ["--timeout-min", "2", "--signal-delay-s", "60"]
     try:
         done = subprocess.run(cli, capture_output=True, text=True, env=env(), cwd=tmp_path, timeout=600)
@@ -316,7 +344,9 @@ def test_a_job_that_hits_its_time_limit_is_requeued_and_resumes(tmp_path):
     job_log = "".join(p.read_text() for p in (out / "_submitit").glob("*/*_log.out"))
     assert "this job is timed-out" in job_log
     stopped = [int(s) for s in re.findall(r"SIGTERM: wrote \S*step_(\d+)\.pt", (out / key / "stdout.log").read_text())]
-    resumed = [int(s) for s in re.findall(r"resumed \S*step_(\d+)\.pt at step \d+", (out / key / "stdout.log").read_text())]
+    resumed = [
+        int(s) for s in re.findall(r"resumed \S*step_(\d+)\.pt at step \d+", (out / key / "stdout.log").read_text())
+    ]
     assert stopped and resumed == stopped and stopped[0] > 1000, (stopped, resumed)
     (config,) = (out / key).glob("runs/*/config.json")
     assert_completed_once(out / key, read_json(config)["args"]["total_timesteps"])
