@@ -54,7 +54,7 @@ RUNS = {
     "sac-crossq-style": ("sac_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16,), "critic_hidden": (16,), "crossq_style": True, "norm_position": "before-linear", "adam_beta1": 0.5, "log_std_bounds": (-20.0, 2.0), "log_std_clip": True, "log_prob": "sbx", "policy_frequency": 1}),
     "crossq": ("crossq_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16, 16), "critic_width": 16, "brn_warmup_steps": 60}),
     "crossq-TTT-mix": ("crossq_mabn.py", {"env_id": "Pendulum-v1", "total_timesteps": 160, "learning_starts": 40, "batch_size": 16, "actor_hidden": (16,), "critic_width": 16, "actor_modes": "TE", "critic_modes": "TTT", "critic_i_mix_ratio": 2, "brn_warmup_steps": 60}),
-    "drqv2": ("drqv2_mabn.py", {"env_id": "cartpole_swingup", "total_timesteps": 192, "learning_starts": 80, "batch_size": 8, "feature_dim": 6, "actor_hidden": (8, 8), "critic_hidden": (8, 8), "buffer_size": 1000}),
+    "drqv2": ("drqv2_mabn.py", {"env_id": "cartpole_swingup", "total_timesteps": 400, "learning_starts": 80, "action_repeat": 8, "batch_size": 8, "feature_dim": 6, "actor_hidden": (8, 8), "critic_hidden": (8, 8), "buffer_size": 1000}),
     "sdsac": ("sdsac_mabn.py", {"env_id": "ALE/Breakout-v5", "total_timesteps": 240, "learning_starts": 80, "batch_size": 8, "actor_hidden": (8,), "critic_hidden": (8,), "update_frequency": 2, "max_episode_frames": 160, "buffer_size": 1000}),
 }  # fmt: skip
 
