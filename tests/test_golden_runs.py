@@ -8,13 +8,13 @@ at the first update grew to 1e-2 of a tag's scale within these 120 updates (floa
 AVX512, against an AMD EPYC, AVX2, natively and under ATEN_CPU_CAPABILITY=default), as large as a small bug's effect.
 The scripts compute in torch's default dtype, so these runs set it to float64: rounding starts at 1e-16 and stays
 below the float32 resolution of TensorBoard's scalars. Measured on the AMD EPYC (torch 2.13.0 CPU build), natively,
-under ATEN_CPU_CAPABILITY=default, and under that with MKL_CBWR=COMPATIBLE and ONEDNN_MAX_CPU_ISA=SSE41: seven runs
-log bit-identical values, drqv2's differ by at most 2.8e-7 of their tag's scale.
+under ATEN_CPU_CAPABILITY=default, and under that with MKL_CBWR=COMPATIBLE and ONEDNN_MAX_CPU_ISA=SSE41: the eight runs
+log bit-identical values (a longer drqv2 run, 240 frames at action repeat 2, differed by 2.8e-7 of a tag's scale).
 
 So on the machine kind that recorded the values (torch's version, its CPU capability and the CPU model, stored beside
 them) every value must be identical; elsewhere each must agree to TOLERANCE of its tag's scale (the largest |value|
 the tag logs): 35x the largest spread measured, and far below the effect of each of these one-line bugs, each made by
-hand and seen to fail this file natively and under ATEN_CPU_CAPABILITY=default and avx2: a term moved to another
+hand and seen to fail this file natively (AVX2) and under ATEN_CPU_CAPABILITY=default: a term moved to another
 pass, buffer_x dropped in main, a mode letter read from another position, an RNG draw added to acting, a default
 changed.
 
