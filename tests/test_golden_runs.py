@@ -60,9 +60,11 @@ RUNS = {
 
 
 def machine() -> dict[str, str]:
-    """What decides the rounding: torch's version, its SIMD path and the CPU model (MKL picks kernels per model)."""
+    """What decides the rounding: torch's version, its SIMD path and the CPU model (MKL picks kernels per model). A
+    virtual machine may name only the vendor ("AMD EPYC"), so the CPU family and model numbers count too."""
     info = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    model = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), "?")
+    field = {k.strip(): v.strip() for k, _, v in (line.partition(":") for line in info[::-1] if ":" in line)}
+    model = f"{field.get('model name', '?')} (family {field.get('cpu family', '?')}, model {field.get('model', '?')})"
     return {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__, "cpu_model": model}
 
 
