@@ -172,3 +172,50 @@ def test_norm_passes_use_the_fast_kernels(kind):
             ("native_batch_norm" in log.ops) == (mode == "E") and "clone" not in log.ops and "copy_" not in log.ops
         ), log.ops
         assert ("native_group_norm" in log.ops) == (mode == "T")
+
+
+def test_norm_cost_stand_ins_are_what_its_docstring_says():
+    # bugs caught in benchmark/norm_cost.py's --stand-ins (README's floor and fold figures): the fold's shift without
+    # the scale (t = bias - running_mean), the fold applied to a T-mode layer, "one multiply" leaving a batch norm in
+    norm_cost = load_script("benchmark/norm_cost.py")
+    torch.manual_seed(0)
+    mlp = sac.MLP(6, (8, 8), 3, sac.NormConfig(), members=2).double()
+    with torch.no_grad():
+        for layer in mlp.net:
+            if isinstance(layer, sac.MemberBatchNorm):
+                layer.weight.uniform_(0.5, 2), layer.bias.uniform_(-1, 1)
+                layer.running_mean.uniform_(-1, 1), layer.running_var.uniform_(0.5, 2)
+    x = torch.randn(16, 6, dtype=torch.float64)
+    folded = norm_cost.folded_forward(sac)
+    for training in (False, True):
+        mlp.train(training)
+        expected = copy.deepcopy(mlp)(x)  # a copy: T mode moves the running statistics
+        torch.testing.assert_close(folded(copy.deepcopy(mlp), x), expected, rtol=1e-12, atol=1e-12)
+    stand_in = norm_cost.Scale(2, 8).double()
+    h = torch.randn(2, 8, 16, dtype=torch.float64)
+    with torch.no_grad():
+        stand_in.weight.uniform_(0.5, 2)
+    torch.testing.assert_close(stand_in(h), h * stand_in.weight)
+    kernels = {}
+    for variant in ("", "one multiply", "E folded"):
+        step = norm_cost.update_step("bn", variant)
+        with NormKernels() as seen:
+            step(0)  # a critic update and two actor updates
+        kernels[variant] = seen.calls
+    assert kernels[""] == {"native_group_norm": 10, "native_batch_norm": 4}  # T: Actor-II, III, II, 2 x Actor-I
+    assert kernels["one multiply"] == {}
+    assert kernels["E folded"] == {"native_group_norm": 10}  # Critic-I's E passes folded away
+
+
+class NormKernels(TorchDispatchMode):
+    """How often each norm kernel's forward runs inside `with`."""
+
+    def __enter__(self):
+        self.calls = {}
+        return super().__enter__()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.overloadpacket.__name__
+        if name in ("native_group_norm", "native_batch_norm"):
+            self.calls[name] = self.calls.get(name, 0) + 1
+        return func(*args, **(kwargs or {}))
