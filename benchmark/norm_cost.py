@@ -176,6 +176,7 @@ class CountOps(TorchDispatchMode):
 
 
 def per_call_us(f, calls: int = 300) -> float:
+    """f's time per call in microseconds: the best of 5 runs of `calls` calls, after 20 to warm up."""
     for _ in range(20):
         f()
     best = float("inf")
@@ -188,9 +189,9 @@ def per_call_us(f, calls: int = 300) -> float:
 
 
 def ops(steps: dict) -> None:
-    """The ops each configuration dispatches per update step (a critic update and two actor updates), and what one
-    layer's pieces cost alone: the group-norm kernel and a multiply on a critic layer's [1, 512, 256] activations, six
-    small ops on 512 statistics alone and right after the group norm."""
+    """The ops each configuration dispatches per update step (a critic update and, on average, one actor update), and
+    what one layer's pieces cost alone: the group-norm kernel and a multiply on a critic layer's [1, 512, 256]
+    activations, six small ops on 512 statistics alone and right after the group norm."""
     for name, step in steps.items():
         for i in range(4):  # past the first update's pass table
             step(i)
@@ -223,13 +224,8 @@ def relu_alone(steps: dict) -> None:
             step(0)
         us = []
         for grad, result, threshold in capture.calls:
-            for _ in range(5):
-                torch.ops.aten.threshold_backward(grad, result, threshold)
-            start = time.perf_counter()
-            for _ in range(300):
-                torch.ops.aten.threshold_backward(grad, result, threshold)
-            us.append(f"{tuple(grad.shape)} contiguous={grad.is_contiguous() and result.is_contiguous()} "
-                      f"{(time.perf_counter() - start) / 300 * 1e6:.0f} us")  # fmt: skip
+            call = per_call_us(lambda: torch.ops.aten.threshold_backward(grad, result, threshold))  # noqa: B023
+            us.append(f"{tuple(grad.shape)} contiguous={grad.is_contiguous() and result.is_contiguous()} {call:.0f} us")
         print(f"{name}: threshold_backward timed alone, per call: " + "; ".join(us))
 
 
@@ -248,9 +244,10 @@ def main() -> None:
     configs = {name: (norm, "") for name, norm in CONFIGS.items()}
     configs |= {name: (norm, name) for name, norm in STAND_INS.items()} if opts.stand_ins else {}
     steps = {name: update_step(norm, variant, opts.compile) for name, (norm, variant) in configs.items()}
-    for step in steps.values():  # under --compile the first steps compile: keep them out of the rounds
-        for i in range(6 if opts.compile else 0):
-            step(i)
+    if opts.compile:  # the first steps compile: keep them out of the rounds
+        for step in steps.values():
+            for i in range(6):
+                step(i)
     if opts.profile:
         return profile(steps, opts.profile_rows)
     if opts.relu:

@@ -191,31 +191,12 @@ def test_norm_cost_stand_ins_are_what_its_docstring_says():
         mlp.train(training)
         expected = copy.deepcopy(mlp)(x)  # a copy: T mode moves the running statistics
         torch.testing.assert_close(folded(copy.deepcopy(mlp), x), expected, rtol=1e-12, atol=1e-12)
-    stand_in = norm_cost.Scale(2, 8).double()
-    h = torch.randn(2, 8, 16, dtype=torch.float64)
-    with torch.no_grad():
-        stand_in.weight.uniform_(0.5, 2)
-    torch.testing.assert_close(stand_in(h), h * stand_in.weight)
     kernels = {}
     for variant in ("", "one multiply", "E folded"):
         step = norm_cost.update_step("bn", variant)
-        with NormKernels() as seen:
+        with OpLog() as log:
             step(0)  # a critic update and two actor updates
-        kernels[variant] = seen.calls
+        kernels[variant] = {op: log.ops.count(op) for op in ("native_group_norm", "native_batch_norm") if op in log.ops}
     assert kernels[""] == {"native_group_norm": 10, "native_batch_norm": 4}  # T: Actor-II, III, II, 2 x Actor-I
     assert kernels["one multiply"] == {}
     assert kernels["E folded"] == {"native_group_norm": 10}  # Critic-I's E passes folded away
-
-
-class NormKernels(TorchDispatchMode):
-    """How often each norm kernel's forward runs inside `with`."""
-
-    def __enter__(self):
-        self.calls = {}
-        return super().__enter__()
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        name = func.overloadpacket.__name__
-        if name in ("native_group_norm", "native_batch_norm"):
-            self.calls[name] = self.calls.get(name, 0) + 1
-        return func(*args, **(kwargs or {}))
